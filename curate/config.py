@@ -1,0 +1,262 @@
+"""Typed curation config: defaults < dataset preset (manifests/datasets.yaml) < YAML file < CLI flags."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rap_model.features import KeypointConfig
+
+from .errors import CurationError
+
+KINDS = ("scan", "submap")
+
+
+@dataclass
+class KeyframeConfig:
+    """A frame becomes a keyframe once the sensor moved min_distance or turned min_rotation_deg since
+    the last keyframe, and at least min_time passed (frames of a stationary sensor are redundant)."""
+
+    min_time: float = 0.0
+    min_distance: float = 1.0
+    min_rotation_deg: float = 10.0
+
+
+@dataclass
+class SearchConfig:
+    """Algorithm 2's parameters."""
+
+    beta: float = 0.5  # target samples per keyframe
+    t_max: int = 100  # attempts per target sample
+    n_min: int = 2
+    n_max: int = 8
+    f_min: int = 1
+    f_max: int = 1
+    d_max: float = 100.0  # metres between any two view centres
+    eps_overlap: float = 0.01  # voxel IoU for an edge of the overlap graph
+    v_overlap: float | None = None  # overlap voxel [m]; None means 4 * v_d
+
+    def overlap_voxel(self, v_d: float) -> float:
+        return self.v_overlap if self.v_overlap is not None else 4.0 * v_d
+
+
+@dataclass
+class DeskewConfig:
+    # "auto": on where the source has per-point time and is not deskewed already.
+    mode: str = "auto"  # auto | on | off
+    min_range: float = 0.0
+    max_range: float = 1000.0
+
+
+@dataclass
+class DescriptorConfig:
+    name: str = "fpfh"
+    weights: str | None = None  # MiniSpinNet weights file
+    options: dict = field(default_factory=dict)
+
+    def build(self):
+        from rap_model.features import build_descriptor
+
+        options = dict(self.options)
+        if self.weights is not None:
+            options["weights"] = self.weights
+        return build_descriptor(self.name, **options)
+
+
+@dataclass
+class OutputConfig:
+    shard_max_samples: int = 200
+    shard_max_bytes: int = 512 * 1024 * 1024
+    store_dense: bool = False  # also store each view's voxelized dense cloud (for evaluation)
+
+
+@dataclass
+class SplitConfig:
+    validation: list[str] = field(default_factory=list)  # sequences kept out of training
+    validation_fraction: float = 0.0  # else: this fraction of samples (by key hash) is validation
+
+
+@dataclass
+class CurateConfig:
+    dataset: str = "kitti"
+    kind: str = "scan"
+    seed: int = 0
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    deskew: DeskewConfig = field(default_factory=DeskewConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    features: KeypointConfig = field(default_factory=KeypointConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def fingerprint(self) -> str:
+        """Hash of everything that changes the samples (so a re-run into the same folder is safe)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def manifests_dir() -> Path:
+    env = os.environ.get("RAP_MANIFESTS")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "manifests"
+
+
+def load_presets() -> dict:
+    path = manifests_dir() / "datasets.yaml"
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise CurationError(f"{path}: cannot read the dataset presets ({e.strerror})") from None
+
+
+def preset_overrides(dataset: str, kind: str) -> dict:
+    """The paper's table row for (dataset, kind) as config overrides."""
+    presets = load_presets()
+    if dataset not in presets:
+        raise CurationError(f"unknown dataset {dataset!r}; presets: {', '.join(sorted(presets))}")
+    entry = presets[dataset]
+    if kind not in entry:
+        have = [k for k in KINDS if k in entry]
+        raise CurationError(f"dataset {dataset!r} has no {kind!r} preset (has: {', '.join(have)})")
+    row = entry[kind]
+    search = {k: row[k] for k in ("n_max", "f_max", "eps_overlap") if row.get(k) is not None}
+    search["d_max"] = math.inf if row.get("d_max") is None else row["d_max"]
+    features = {"voxel_size": row["v_d"]}
+    if row.get("alpha_s") is not None:
+        features["alpha_s"] = row["alpha_s"]
+    out: dict[str, Any] = {"dataset": dataset, "kind": kind, "search": search, "features": features}
+    split = {k: entry[k] for k in ("validation", "validation_fraction") if k in entry}
+    if split:
+        out["split"] = split
+    if entry.get("deskewed"):
+        out["deskew"] = {"mode": "off"}
+    return out
+
+
+def _merge(target, overrides: dict, where: str):
+    """Apply nested overrides to a dataclass in place, type-checking each leaf."""
+    names = {f.name: f for f in fields(target)}
+    for key, value in overrides.items():
+        if key not in names:
+            raise CurationError(f"{where}: unknown config key {key!r} (known: {', '.join(names)})")
+        current = getattr(target, key)
+        if is_dataclass(current):
+            if not isinstance(value, dict):
+                raise CurationError(f"{where}: {key!r} must be a mapping")
+            if dataclasses.is_dataclass(current) and getattr(current, "__dataclass_params__").frozen:
+                merged = asdict(current)
+                merged.update(_check_leaves(type(current), value, f"{where}.{key}"))
+                setattr(target, key, type(current)(**merged))
+            else:
+                _merge(current, value, f"{where}.{key}")
+        else:
+            setattr(target, key, _coerce(current, value, f"{where}.{key}"))
+
+
+def _check_leaves(cls, values: dict, where: str) -> dict:
+    known = {f.name: f for f in fields(cls)}
+    defaults = cls()
+    out = {}
+    for key, value in values.items():
+        if key not in known:
+            raise CurationError(f"{where}: unknown config key {key!r} (known: {', '.join(known)})")
+        out[key] = _coerce(getattr(defaults, key), value, f"{where}.{key}")
+    return out
+
+
+def _coerce(current, value, where: str):
+    if value is None or current is None or isinstance(current, (dict, list)):
+        return value
+    try:
+        if isinstance(current, bool):
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        return type(current)(value)
+    except (TypeError, ValueError):
+        raise CurationError(f"{where}: {value!r} is not a valid {type(current).__name__}") from None
+
+
+def parse_assignments(items: list[str]) -> dict:
+    """`a.b=1` strings (from `--set`) as a nested dict; values parsed as YAML scalars."""
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise CurationError(f"--set {item!r}: expected KEY=VALUE, e.g. search.d_max=50")
+        key, raw = item.split("=", 1)
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def load_yaml_overrides(path: str | Path, kind: str) -> dict:
+    """A config file: nested keys as in CurateConfig; optional `scan:`/`submap:` sections per kind."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except OSError as e:
+        raise CurationError(f"{path}: cannot read config ({e.strerror})") from None
+    except yaml.YAMLError as e:
+        raise CurationError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise CurationError(f"{path}: a config file must be a mapping of keys")
+    per_kind = {k: data.pop(k) for k in KINDS if k in data}
+    overrides = dict(data)
+    if kind in per_kind:
+        overrides = _deep_update(overrides, per_kind[kind])
+    return overrides
+
+
+def _deep_update(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _deep_update(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def build_config(dataset: str, kind: str, *layers: tuple[str, dict]) -> CurateConfig:
+    """Defaults, then the preset row, then each (name, overrides) layer in order."""
+    if kind not in KINDS:
+        raise CurationError(f"unknown sample kind {kind!r}; expected one of {', '.join(KINDS)}")
+    config = CurateConfig()
+    _merge(config, preset_overrides(dataset, kind), f"preset {dataset}/{kind}")
+    for name, overrides in layers:
+        _merge(config, overrides, name)
+    validate(config)
+    return config
+
+
+def validate(c: CurateConfig) -> None:
+    s = c.search
+    checks = [
+        (1 <= s.n_min <= s.n_max, f"search.n_min ({s.n_min}) must be in [1, n_max ({s.n_max})]"),
+        (1 <= s.f_min <= s.f_max, f"search.f_min ({s.f_min}) must be in [1, f_max ({s.f_max})]"),
+        (s.beta > 0, "search.beta must be positive"),
+        (s.t_max >= 1, "search.t_max must be at least 1"),
+        (0.0 <= s.eps_overlap <= 1.0, "search.eps_overlap must be in [0, 1]"),
+        (s.d_max > 0, "search.d_max must be positive"),
+        (c.features.voxel_size > 0, "features.voxel_size must be positive"),
+        (c.features.k_min <= c.features.k_max, "features.k_min must not exceed features.k_max"),
+        (c.deskew.mode in ("auto", "on", "off"), "deskew.mode must be auto, on or off"),
+        (c.output.shard_max_samples >= 1, "output.shard_max_samples must be at least 1"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise CurationError(f"config: {message}")
