@@ -43,6 +43,9 @@ class SearchConfig:
     d_max: float = 100.0  # metres between any two view centres
     eps_overlap: float = 0.01  # voxel IoU for an edge of the overlap graph
     v_overlap: float | None = None  # overlap voxel [m]; None means 4 * v_d
+    # "local" draws the views near the first one (Algorithm 2's checks unchanged); "uniform" is the
+    # literal algorithm, which on a long sequence almost never places N views within d_max.
+    proposal: str = "local"
 
     def overlap_voxel(self, v_d: float) -> float:
         return self.v_overlap if self.v_overlap is not None else 4.0 * v_d
@@ -255,6 +258,7 @@ def validate(c: CurateConfig) -> None:
         (c.features.voxel_size > 0, "features.voxel_size must be positive"),
         (c.features.k_min <= c.features.k_max, "features.k_min must not exceed features.k_max"),
         (c.deskew.mode in ("auto", "on", "off"), "deskew.mode must be auto, on or off"),
+        (s.proposal in ("local", "uniform"), "search.proposal must be local or uniform"),
         (c.output.shard_max_samples >= 1, "output.shard_max_samples must be at least 1"),
     ]
     for ok, message in checks:

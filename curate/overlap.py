@@ -1,0 +1,83 @@
+"""Overlap between views as the paper defines it: voxel IoU on a world-frame grid of size v_overlap
+(occupied voxels in the intersection over occupied voxels in the union).
+
+A view is reduced to the sorted unique int64 keys of its occupied voxels. The grid is fixed in the
+world frame, so a submap's keys are the union of its keyframes' keys.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+_BITS = 21  # per axis; three axes fill 63 bits of an int64
+_OFFSET = 1 << (_BITS - 1)  # voxel indices in [-2^20, 2^20) are stored shifted to be non-negative
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float, pose: np.ndarray | None = None) -> np.ndarray:
+    """Sorted unique int64 keys of the voxels occupied by `points` ((P, 3); world frame, or the frame
+    whose world-from-frame `pose` is given)."""
+    if voxel_size <= 0:
+        raise ValueError(f"overlap: voxel_size must be positive, got {voxel_size}")
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"overlap: points must have shape (P, 3), got {points.shape}")
+    if pose is not None:
+        pose = np.asarray(pose, dtype=np.float64)
+        points = points @ pose[:3, :3].T + pose[:3, 3]
+    index = np.floor(points / voxel_size).astype(np.int64)
+    if len(index) and (index.min() < -_OFFSET or index.max() >= _OFFSET):
+        raise ValueError(
+            f"overlap: points span voxel indices [{index.min()}, {index.max()}] at {voxel_size} m; "
+            f"keys hold [{-_OFFSET}, {_OFFSET - 1}] per axis"
+        )
+    index += _OFFSET
+    keys = (index[:, 0] << (2 * _BITS)) | (index[:, 1] << _BITS) | index[:, 2]
+    return np.unique(keys)
+
+
+def union_keys(keys_list: Sequence[np.ndarray]) -> np.ndarray:
+    """Keys of the union of several views (a submap from its keyframes)."""
+    if len(keys_list) == 0:
+        return np.empty(0, dtype=np.int64)
+    return np.unique(np.concatenate([_checked(keys) for keys in keys_list]))
+
+
+def _checked(keys: np.ndarray) -> np.ndarray:
+    keys = np.asarray(keys)
+    if keys.dtype != np.int64 or keys.ndim != 1:
+        raise ValueError(f"overlap: voxel keys must be a 1-D int64 array, got {keys.dtype} {keys.shape}")
+    if len(keys) > 1 and not np.all(keys[1:] > keys[:-1]):
+        raise ValueError("overlap: voxel keys must be sorted and unique (use voxel_keys)")
+    return keys
+
+
+def overlap_ratio(keys_a: np.ndarray, keys_b: np.ndarray) -> float:
+    """|A ∩ B| / |A ∪ B| of two sorted unique key arrays (0 when both are empty)."""
+    small, large = sorted((_checked(keys_a), _checked(keys_b)), key=len)
+    if len(small) == 0:
+        return 0.0
+    position = np.minimum(np.searchsorted(large, small), len(large) - 1)
+    shared = int(np.count_nonzero(large[position] == small))
+    return shared / (len(small) + len(large) - shared)
+
+
+def overlap_matrix(keys_list: Sequence[np.ndarray]) -> np.ndarray:
+    """(N, N) float64 symmetric matrix of pairwise voxel IoU, 1 on the diagonal."""
+    n = len(keys_list)
+    matrix = np.eye(n, dtype=np.float64)
+    for a in range(n):
+        for b in range(a + 1, n):
+            matrix[a, b] = matrix[b, a] = overlap_ratio(keys_list[a], keys_list[b])
+    return matrix
+
+
+def is_connected(matrix: np.ndarray, eps: float) -> bool:
+    """Whether the graph with an edge (a, b) wherever matrix[a, b] >= eps is connected."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1] or matrix.shape[0] == 0:
+        raise ValueError(f"overlap: need a non-empty square overlap matrix, got shape {matrix.shape}")
+    n_components, _ = connected_components(matrix >= eps, directed=False)
+    return n_components == 1

@@ -1,0 +1,76 @@
+import numpy as np
+import open3d as o3d
+import pytest
+from scipy.spatial.transform import Rotation
+
+from curate.views import accumulate_view, reference_offset, view_centre, view_pose
+from rap_model.features.keypoints import voxel_downsample
+
+
+def pose(yaw_deg, translation):
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    out[:3, 3] = translation
+    return out
+
+
+def keyframes(n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = [pose(7.0 * i, [1.5 * i, 0.3 * i, 0.05 * i]) for i in range(n)]
+    points = [rng.uniform(-8, 8, size=(400 + 50 * i, 3)).astype(np.float32) for i in range(n)]
+    return points, poses
+
+
+def test_submap_equals_manual_transform_and_voxelize():
+    points, poses = keyframes(3)
+    view = accumulate_view(points, poses, reference=1, voxel_size=0.5)
+
+    reference_inv = np.linalg.inv(poses[1])
+    manual = []
+    for p, T in zip(points, poses):
+        relative = reference_inv @ T
+        manual.append(p.astype(np.float64) @ relative[:3, :3].T + relative[:3, 3])
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(manual)))
+    expected = np.asarray(cloud.voxel_down_sample(0.5).points)
+    assert view.dtype == np.float32 and view.shape == expected.shape
+    np.testing.assert_allclose(view, expected, atol=1e-5)
+
+
+def test_view_is_in_the_reference_sensor_frame():
+    # The same world points seen from every keyframe accumulate onto the reference keyframe's view.
+    world = np.random.default_rng(2).uniform(-10, 10, size=(300, 3))
+    poses = [pose(20.0 * i, [2.0 * i, -1.0 * i, 0.0]) for i in range(3)]
+    seen = [(world - T[:3, 3]) @ T[:3, :3] for T in poses]
+    view = accumulate_view(seen, poses, reference=2, voxel_size=1e-3)
+    np.testing.assert_allclose(np.sort(view, axis=0), np.sort(seen[2], axis=0), atol=1e-4)
+    world_again = view.astype(np.float64) @ view_pose(poses, 2)[:3, :3].T + view_pose(poses, 2)[:3, 3]
+    np.testing.assert_allclose(np.sort(world_again, axis=0), np.sort(world, axis=0), atol=1e-4)
+
+
+def test_scan_view_is_the_voxelized_keyframe():
+    points, poses = keyframes(1)
+    np.testing.assert_array_equal(accumulate_view(points, poses, 0, 0.5), voxel_downsample(points[0], 0.5))
+
+
+def test_reference_is_the_middle_keyframe_and_pose_and_centre():
+    assert [reference_offset(f) for f in (1, 2, 3, 4, 600)] == [0, 1, 1, 2, 300]
+    _, poses = keyframes(3)
+    np.testing.assert_array_equal(view_pose(poses, 1), poses[1])
+    points = np.array([[1.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    np.testing.assert_allclose(view_centre(points, pose(90.0, [10.0, 0.0, 0.0])), [10.0, 2.0, 0.0], atol=1e-12)
+
+
+def test_bad_input_is_rejected():
+    points, poses = keyframes(2)
+    with pytest.raises(ValueError, match="2 point clouds but 1 poses"):
+        accumulate_view(points, poses[:1], 0, 0.5)
+    with pytest.raises(ValueError, match="outside"):
+        accumulate_view(points, poses, 2, 0.5)
+    with pytest.raises(ValueError, match="positive"):
+        accumulate_view(points, poses, 0, 0.0)
+    with pytest.raises(ValueError, match=r"keyframe 1 .* shape"):
+        accumulate_view([points[0], points[1][:, :2]], poses, 0, 0.5)
+    with pytest.raises(ValueError, match="at least one"):
+        reference_offset(0)
+    with pytest.raises(ValueError, match="empty"):
+        view_centre(np.zeros((0, 3)), np.eye(4))
