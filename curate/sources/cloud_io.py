@@ -1,0 +1,131 @@
+"""One point-cloud file in, (P, 3) float32 points (+ per-point time) out.
+
+Formats:
+- `.bin`: KITTI Velodyne layout, float32 x y z intensity, 16 bytes per point (read with np.fromfile);
+- `.pcd` / `.ply`: read with open3d's tensor IO, which keeps every extra field;
+- `.npy`: an (N, 3) or (N, 4) float array (x y z [intensity]) or a structured array with fields x, y, z.
+Per-point time is the first present field of TIME_FIELDS. Float fields are seconds, integer fields are
+nanoseconds (Ouster's uint32 `t`). Values are returned as stored (offsets or absolute); what they are
+relative to is the source's business (see curate.sources.folder). Errors are ValueError naming the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CLOUD_SUFFIXES = (".bin", ".pcd", ".ply", ".npy")
+TIME_FIELDS = ("t", "time", "timestamp")
+KITTI_POINT_BYTES = 16  # float32 x y z intensity
+
+
+@dataclass
+class Cloud:
+    points: np.ndarray  # (P, 3) float32
+    point_time: np.ndarray | None  # (P,) float64 [s] as stored, when the file has a time field
+    time_field: str | None  # the field it came from
+
+
+def read_kitti_bin(path: str | Path) -> np.ndarray:
+    """(P, 4) float32 x y z intensity of a KITTI .bin scan."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size % KITTI_POINT_BYTES:
+            raise ValueError(f"{path}: {size} bytes is not a multiple of {KITTI_POINT_BYTES} (float32 x y z i)")
+        return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror})") from None
+
+
+def _seconds(values: np.ndarray) -> np.ndarray:
+    values = np.asarray(values).reshape(-1)
+    if np.issubdtype(values.dtype, np.integer):
+        return values.astype(np.float64) * 1e-9
+    return values.astype(np.float64)
+
+
+def _read_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None, str | None]:
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        cloud = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in cloud.point:
+        raise ValueError(f"{path}: no points read (empty or unreadable {path.suffix[1:].upper()} file)")
+    points = cloud.point.positions.numpy()
+    for name in TIME_FIELDS:
+        if name in cloud.point:
+            return points, _seconds(cloud.point[name].numpy()), name
+    return points, None, None
+
+
+def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None, str | None]:
+    try:
+        array = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable .npy array ({e})") from None
+    if array.dtype.names is not None:
+        missing = [a for a in "xyz" if a not in array.dtype.names]
+        if missing:
+            raise ValueError(f"{path}: structured array without field(s) {', '.join(missing)}")
+        points = np.stack([array[a] for a in "xyz"], axis=-1).reshape(-1, 3)
+        for name in TIME_FIELDS:
+            if name in array.dtype.names:
+                return points, _seconds(array[name]), name
+        return points, None, None
+    if array.ndim != 2 or array.shape[1] not in (3, 4) or not np.issubdtype(array.dtype, np.floating):
+        raise ValueError(f"{path}: expected a float (N, 3) or (N, 4) array, got {array.dtype} {array.shape}")
+    return array[:, :3], None, None
+
+
+def read_cloud(path: str | Path) -> Cloud:
+    """Read one cloud; rejects empty clouds and non-finite coordinates or times."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in CLOUD_SUFFIXES:
+        raise ValueError(f"{path}: unknown cloud format (expected {', '.join(CLOUD_SUFFIXES)})")
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    if suffix == ".bin":
+        points, point_time, field = read_kitti_bin(path)[:, :3], None, None
+    elif suffix == ".npy":
+        points, point_time, field = _read_npy(path)
+    else:
+        points, point_time, field = _read_open3d(path)
+    if len(points) == 0:
+        raise ValueError(f"{path}: empty scan (no points)")
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        raise ValueError(f"{path}: {int((~finite).sum())} of {len(points)} points are NaN or infinite")
+    if point_time is not None and not np.isfinite(point_time).all():
+        raise ValueError(f"{path}: field {field!r} has non-finite per-point times")
+    return Cloud(points=np.ascontiguousarray(points, dtype=np.float32), point_time=point_time, time_field=field)
+
+
+def write_kitti_bin(path: str | Path, points: np.ndarray, intensity: np.ndarray) -> None:
+    data = np.empty((len(points), 4), dtype=np.float32)
+    data[:, :3] = points
+    data[:, 3] = intensity
+    data.tofile(path)
+
+
+def write_ply(path: str | Path, fields: dict[str, np.ndarray]) -> None:
+    """A binary little-endian PLY with one vertex property per field (1-D arrays of equal length)."""
+    ply_types = {"f4": "float", "f8": "double", "i4": "int", "u1": "uchar", "u2": "ushort", "i2": "short"}
+    dtype = np.dtype([(name, np.asarray(a).dtype.newbyteorder("<")) for name, a in fields.items()])
+    n = len(next(iter(fields.values())))
+    table = np.empty(n, dtype=dtype)
+    for name, values in fields.items():
+        table[name] = values
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    for name in fields:
+        code = dtype[name].str[1:]
+        if code not in ply_types:
+            raise ValueError(f"{path}: field {name!r} has dtype {dtype[name]}, which PLY cannot store")
+        header.append(f"property {ply_types[code]} {name}")
+    header.append("end_header\n")
+    with open(path, "wb") as f:
+        f.write("\n".join(header).encode("ascii"))
+        f.write(table.tobytes())
