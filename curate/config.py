@@ -195,7 +195,8 @@ def _coerce(current, value, where: str):
 
 
 def parse_assignments(items: list[str]) -> dict:
-    """`a.b=1` strings (from `--set`) as a nested dict; values parsed as YAML scalars."""
+    """`a.b=1` strings (from `--set`) as a nested dict; values parsed as YAML scalars.
+    A leading `scan.` or `submap.` applies the value to that sample kind only."""
     out: dict = {}
     for item in items:
         if "=" not in item:
@@ -220,11 +221,13 @@ def load_yaml_overrides(path: str | Path, kind: str) -> dict:
         raise CurationError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(data, dict):
         raise CurationError(f"{path}: a config file must be a mapping of keys")
-    per_kind = {k: data.pop(k) for k in KINDS if k in data}
-    overrides = dict(data)
-    if kind in per_kind:
-        overrides = _deep_update(overrides, per_kind[kind])
-    return overrides
+    return for_kind(data, kind)
+
+
+def for_kind(overrides: dict, kind: str) -> dict:
+    """Overrides with their `scan:` / `submap:` section (if any) applied for `kind`."""
+    common = {k: v for k, v in overrides.items() if k not in KINDS}
+    return _deep_update(common, overrides.get(kind) or {})
 
 
 def _deep_update(base: dict, extra: dict) -> dict:
@@ -257,6 +260,7 @@ def validate(c: CurateConfig) -> None:
         (s.d_max > 0, "search.d_max must be positive"),
         (c.features.voxel_size > 0, "features.voxel_size must be positive"),
         (c.features.k_min <= c.features.k_max, "features.k_min must not exceed features.k_max"),
+        (c.kind != "scan" or s.f_max == 1, f"search.f_max is {s.f_max} but scan samples have one keyframe per view (f_max = 1)"),
         (c.deskew.mode in ("auto", "on", "off"), "deskew.mode must be auto, on or off"),
         (s.proposal in ("local", "uniform"), "search.proposal must be local or uniform"),
         (c.output.shard_max_samples >= 1, "output.shard_max_samples must be at least 1"),

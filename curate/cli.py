@@ -1,0 +1,125 @@
+"""`curate`: recordings to sharded multi-view registration samples.
+
+    curate --dataset kitti --root PATH --out PATH [--sequences 00 05] [--kind scan|submap|both]
+           [--workers N] [--seed S] [--config FILE] [--set KEY=VALUE ...] [--on-error fail|skip]
+    curate synth --out DIR [--frames N] [--seed S] [--sequences 00 01] [--distorted]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from .config import KINDS, build_config, for_kind, load_yaml_overrides, parse_assignments
+from .errors import CurationError
+
+
+def curate_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="curate", description="Curate multi-view registration samples from recordings.",
+                                epilog="`curate synth --help` writes the embedded synthetic recording.")
+    p.add_argument("--dataset", default="kitti", help="dataset preset from manifests/datasets.yaml (kitti, synthetic, ...)")
+    p.add_argument("--source", default=None, help="recording layout when it differs from the dataset's: kitti | folder")
+    p.add_argument("--root", required=True, type=Path, help="recording root (KITTI: the dataset/ folder)")
+    p.add_argument("--out", required=True, type=Path, help="output folder (shards, manifest, report)")
+    p.add_argument("--sequences", nargs="+", default=None, help="sequences to curate (default: all)")
+    p.add_argument("--kind", choices=[*KINDS, "both"], default="scan")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    p.add_argument("--threads-per-worker", type=int, default=1)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--config", type=Path, default=None, help="YAML file of config overrides")
+    p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. --set search.d_max=50 or --set submap.search.f_max=20 (repeatable)")
+    p.add_argument("--poses", default=None, help="poses file for a sequence without ground truth (KITTI 3x4, TUM or 4x4)")
+    p.add_argument("--times", default=None, help="frame times file (folder sources)")
+    p.add_argument("--descriptor", default=None, help="local descriptor: fpfh (default) | minispinnet")
+    p.add_argument("--descriptor-weights", default=None, help="weights file of a learned descriptor")
+    p.add_argument("--on-error", choices=["fail", "skip"], default="fail",
+                   help="bad frames: stop with an error (default) or skip them and count them in the summary")
+    p.add_argument("--keep-cache", action="store_true", help="keep the per-keyframe cache after a sequence is done")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def synth_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="curate synth", description="Write the synthetic LiDAR recording (KITTI layout).")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sequences", nargs="+", default=["00", "01"], help="sequences to write (the synthetic preset validates on 01)")
+    p.add_argument("--distorted", action="store_true",
+                   help="write the variant with per-point time and real motion distortion (folder layout, PLY with a t field) with its undistorted truth, instead of the KITTI layout")
+    return p
+
+
+def _configs(args) -> dict:
+    kinds = list(KINDS) if args.kind == "both" else [args.kind]
+    configs = {}
+    for kind in kinds:
+        layers = []
+        if args.config is not None:
+            layers.append((str(args.config), load_yaml_overrides(args.config, kind)))
+        flags: dict = {}
+        if args.seed is not None:
+            flags["seed"] = args.seed
+        if args.descriptor is not None:
+            flags.setdefault("descriptor", {})["name"] = args.descriptor
+        if args.descriptor_weights is not None:
+            flags.setdefault("descriptor", {})["weights"] = args.descriptor_weights
+        layers.append(("command line", flags))
+        layers.append(("--set", for_kind(parse_assignments(args.assignments), kind)))
+        configs[kind] = build_config(args.dataset, kind, *layers)
+    return configs
+
+
+def run_curate(argv: list[str]) -> int:
+    from .pipeline import RunOptions, SourceSpec, report_stats, run_curation
+    from .report import format_summary
+    from .sources import list_sequences
+
+    args = curate_parser().parse_args(argv)
+    configs = _configs(args)
+    layout = args.source or args.dataset
+    available = list_sequences(layout, args.root)
+    sequences = args.sequences or available
+    unknown = [s for s in sequences if s not in available]
+    if unknown:
+        raise CurationError(f"{args.root}: unknown sequence {unknown[0]!r}; available: {', '.join(available) or 'none'}")
+    if args.poses is not None and len(sequences) != 1:
+        raise CurationError("--poses gives the poses of one sequence: name it with --sequences")
+    specs = [SourceSpec(layout, str(args.root), s, args.poses, args.times) for s in sequences]
+    options = RunOptions(out=args.out, workers=max(1, args.workers), threads_per_worker=max(1, args.threads_per_worker),
+                         on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress)
+    stats = run_curation(specs, configs, options)
+    print(format_summary(report_stats(stats)))
+    print(f"wrote {args.out}/manifest.parquet, shards in {args.out}/shards, report in {args.out}/report")
+    return 0
+
+
+def run_synth(argv: list[str]) -> int:
+    from .synth import write_synthetic
+
+    args = synth_parser().parse_args(argv)
+    info = write_synthetic(args.out, frames=args.frames, seed=args.seed, sequences=tuple(args.sequences),
+                           distorted=args.distorted)
+    print(f"wrote synthetic recording to {args.out}: {info}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if argv and argv[0] == "synth":
+            return run_synth(argv[1:])
+        return run_curate(argv)
+    except CurationError as e:
+        print(f"curate: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("curate: interrupted; re-run the same command to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
