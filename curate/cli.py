@@ -3,6 +3,7 @@
     curate --dataset kitti --root PATH --out PATH [--sequences 00 05] [--kind scan|submap|both]
            [--workers N] [--seed S] [--config FILE] [--set KEY=VALUE ...] [--on-error fail|skip]
     curate synth --out DIR [--frames N] [--seed S] [--sequences 00 01] [--distorted]
+    curate inspect OUT [--key KEY]
 """
 
 from __future__ import annotations
@@ -50,6 +51,13 @@ def synth_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", nargs="+", default=["00", "01"], help="sequences to write (the synthetic preset validates on 01)")
     p.add_argument("--distorted", action="store_true",
                    help="write the variant with per-point time and real motion distortion (folder layout, PLY with a t field) with its undistorted truth, instead of the KITTI layout")
+    return p
+
+
+def inspect_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="curate inspect", description="Summarize a curated folder, or one sample.")
+    p.add_argument("out", type=Path, help="a curated output folder (or its manifest.parquet)")
+    p.add_argument("--key", default=None, help="print one sample's views, poses and overlap")
     return p
 
 
@@ -107,11 +115,45 @@ def run_synth(argv: list[str]) -> int:
     return 0
 
 
+def run_inspect(argv: list[str]) -> int:
+    import json
+
+    import numpy as np
+
+    from .manifest import read_manifest
+    from .reader import SampleReader
+
+    args = inspect_parser().parse_args(argv)
+    samples, shards, run_info = read_manifest(args.out)
+    if args.key is None:
+        print(f"{args.out}: {len(samples)} samples in {len(shards)} shards, curate {run_info.get('version')}, "
+              f"seed {run_info.get('seed')}")
+        if len(samples):
+            table = samples.groupby(["dataset", "sequence", "kind", "split"]).agg(
+                samples=("key", "size"), views=("n_views", "mean"), tokens=("n_tokens", "mean"),
+                largest_view=("max_view_tokens", "max"), overlap_min=("overlap_min", "min"))
+            print(table.round(3).to_string())
+        return 0
+    with SampleReader(args.out) as reader:
+        sample = reader.open(args.key)
+    print(f"{sample.key}: {sample.n_views} views, {sample.n_tokens} keypoints, features {sample.features.shape[1]}-d "
+          f"({sample.meta['descriptor']['name']})")
+    for i, (view, pose) in enumerate(zip(sample.meta["views"], sample.poses)):
+        print(f"  view {i}: frames {view['frames'][0]}..{view['frames'][-1]} ({len(view['frames'])}), "
+              f"{int(sample.view_sizes[i])} keypoints, position {np.round(pose[:3, 3], 2).tolist()}")
+    print("  overlap (voxel IoU):")
+    print("    " + np.array2string(np.array(sample.meta["overlap"]), precision=3, prefix="    "))
+    print("  params: " + json.dumps(sample.meta["params"], sort_keys=True))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         if argv and argv[0] == "synth":
             return run_synth(argv[1:])
+        if argv and argv[0] == "inspect":
+            return run_inspect(argv[1:])
         return run_curate(argv)
     except CurationError as e:
         print(f"curate: error: {e}", file=sys.stderr)
