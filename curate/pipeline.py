@@ -71,6 +71,7 @@ class SequenceStats:
     rejected: dict = field(default_factory=dict)  # reason -> attempts
     seconds: dict = field(default_factory=dict)  # stage -> seconds (summed over workers)
     wall_seconds: float = 0.0
+    peak_worker_rss_mb: float = 0.0  # largest resident set of any process that did per-frame work
 
     @property
     def name(self) -> str:
@@ -140,7 +141,7 @@ def _descriptor(config: CurateConfig):
     return _WORKER["descriptor"]
 
 
-def prepare_keyframe(task: tuple) -> tuple[int, str | None, dict]:
+def prepare_keyframe(task: tuple) -> tuple[int, str | None, dict, float]:
     """Read, deskew and voxelize one keyframe; store its overlap keys and (scan) features."""
     from rap_model.features import extract_view_features
     from rap_model.features.keypoints import voxel_downsample
@@ -175,11 +176,11 @@ def prepare_keyframe(task: tuple) -> tuple[int, str | None, dict]:
             seconds["descriptors"] += time.perf_counter() - t0
     except FrameError as e:
         message = str(e) if e.sequence is not None else f"sequence {spec.sequence}: {e}"
-        return frame_index, message, dict(seconds)
-    return frame_index, None, dict(seconds)
+        return frame_index, message, dict(seconds), _peak_rss_mb()
+    return frame_index, None, dict(seconds), _peak_rss_mb()
 
 
-def build_sample(task: tuple) -> tuple[str, dict, dict, dict]:
+def build_sample(task: tuple) -> tuple[str, dict, dict, dict, float]:
     """Views, keypoints and descriptors of one accepted sample, encoded as shard members."""
     from rap_model.features import extract_view_features
 
@@ -234,7 +235,7 @@ def build_sample(task: tuple) -> tuple[str, dict, dict, dict]:
                      view_sizes=sizes, overlap=overlap, descriptor=meta_base["descriptor"]["name"],
                      descriptor_dim=int(meta_base["descriptor"]["dim"]))
     seconds["encode"] += time.perf_counter() - t0
-    return key, members, row, dict(seconds)
+    return key, members, row, dict(seconds), _peak_rss_mb()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -346,11 +347,12 @@ class Curator:
             groups[self._store_dir(spec, self.configs[kind])].append(kind)
         for store_dir, group in groups.items():
             store = KeyframeStore(store_dir)
-            usable, skipped, frame_seconds = self._prepare_keyframes(spec, keyframes, store, group)
+            usable, skipped, frame_seconds, frame_rss = self._prepare_keyframes(spec, keyframes, store, group)
             for i, kind in enumerate(group):
                 stats = self._curate_kind(spec, source, kind, usable, store)
                 stats.frames, stats.keyframes = len(source), len(keyframes)
                 stats.skipped_frames = skipped
+                stats.peak_worker_rss_mb = max(stats.peak_worker_rss_mb, frame_rss)
                 _add(stats.seconds, frame_seconds if i == 0 else {})
                 stats.seconds["keyframes"] = t_keyframes
                 stats.wall_seconds = time.perf_counter() - wall
@@ -368,14 +370,16 @@ class Curator:
         tasks = [(spec, f, config, store.directory, need_scan) for f in todo]
         seconds: dict = defaultdict(float)
         skipped: dict[int, str] = {}
-        for frame_index, error, part in self._map(prepare_keyframe, tasks, f"{spec.sequence} keyframes"):
+        peak = 0.0
+        for frame_index, error, part, rss in self._map(prepare_keyframe, tasks, f"{spec.sequence} keyframes"):
             _add(seconds, part)
+            peak = max(peak, rss)
             if error is not None:
                 if self.options.on_error != "skip":
                     raise CurationError(error)
                 skipped[frame_index] = error
         usable = np.array([f for f in keyframes if store.has(int(f))], dtype=np.int64)
-        return usable, dict(sorted(skipped.items())), dict(seconds)
+        return usable, dict(sorted(skipped.items())), dict(seconds), peak
 
     def _store_dir(self, spec: SourceSpec, config: CurateConfig) -> Path:
         # The store depends only on what changes per-keyframe products.
@@ -438,8 +442,9 @@ class Curator:
         writer = ShardWriter(shard_dir, prefix, config.output.shard_max_samples, config.output.shard_max_bytes,
                              start_index=next_shard, fingerprint=config.fingerprint())
         try:
-            for key, members, row, seconds in self._map(build_sample, tasks, f"{spec.sequence} {kind} samples"):
+            for key, members, row, seconds, rss in self._map(build_sample, tasks, f"{spec.sequence} {kind} samples"):
                 _add(stats.seconds, seconds)
+                stats.peak_worker_rss_mb = max(stats.peak_worker_rss_mb, rss)
                 t0 = time.perf_counter()
                 writer.write(key, members, row)
                 stats.seconds["writing"] = stats.seconds.get("writing", 0.0) + time.perf_counter() - t0
@@ -483,6 +488,12 @@ class Curator:
                          "attempts": s.attempts} for s in result.samples],
         })
         return result
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _add(total: dict, part: dict) -> None:
