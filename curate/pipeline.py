@@ -233,7 +233,8 @@ def build_sample(task: tuple) -> tuple[str, dict, dict, dict, float]:
     )
     row = sample_row(split=split, dataset=meta_base["dataset"], sequence=meta_base["sequence"], kind=config.kind,
                      view_sizes=sizes, overlap=overlap, descriptor=meta_base["descriptor"]["name"],
-                     descriptor_dim=int(meta_base["descriptor"]["dim"]))
+                     descriptor_dim=int(meta_base["descriptor"]["dim"]),
+                     sum_sq_view_tokens=int((sizes.astype(np.int64) ** 2).sum()))
     seconds["encode"] += time.perf_counter() - t0
     return key, members, row, dict(seconds), _peak_rss_mb()
 
