@@ -1,0 +1,367 @@
+"""Typed training configuration: YAML file plus `key=value` overrides -> `TrainConfig`.
+
+    config = load_config("configs/tiny.yaml", ["optim.matrix_lr=1e-3", "loop.max_steps=20"])
+
+Sections (dataclasses below, defaults = the paper's setting): `data`, `model`, `optim`, `flow`,
+`canonical` (rap_model.canonical.CanonicalConfig), `loop`, `validation`, and the top-level `seed`,
+`out_dir`, `device`. Override values are parsed as YAML (`loop.max_steps=20`, `optim.ema_decay=null`,
+`data.manifests=[{path: out/manifest.parquet, weight: 1}]`). Relative paths are taken relative to
+the working directory the run starts in.
+
+Every mistake is one `ConfigError` line naming the key: an unknown key, a value of the wrong type,
+a value outside its range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rap_model.canonical import CanonicalConfig
+from rap_model.flow import WEIGHTINGS, TIME_SAMPLERS, TimeSampler, build_time_sampler
+from rap_model.model import MODEL_CONFIGS, ModelConfig
+
+from .data import BAD_SAMPLE_POLICIES
+from .planner import OVERSIZE_POLICIES
+
+DEVICES = ("auto", "cpu", "cuda")
+# Fields of rap_model's ModelConfig that a config may not override: the data sets the descriptor.
+_DATA_DEFINED_MODEL_FIELDS = ("name", "descriptor_dim", "descriptor_name")
+
+
+class ConfigError(ValueError):
+    """A configuration file, override or value that cannot be used; the message names the key."""
+
+
+def _check(condition: bool, key: str, message: str) -> None:
+    if not condition:
+        raise ConfigError(f"config key {key}: {message}")
+
+
+@dataclass
+class ManifestSource:
+    """One curated dataset: its manifest (file or folder) and its weight in the mixture."""
+
+    path: str
+    weight: float = 1.0
+
+    def __post_init__(self):
+        _check(self.weight > 0, "weight", f"must be positive, got {self.weight}")
+
+
+@dataclass
+class DataConfig:
+    manifests: list[ManifestSource] = field(default_factory=list)
+    max_tokens: int = 110_000  # per GPU and step (the paper's budget)
+    oversize: str = "crop"  # a sample over max_tokens: "crop" (drop keypoints per view in proportion) or "skip"
+    loader_workers: int = 4  # DataLoader worker processes per rank (0: load in the training process)
+    verify_checksums: bool = True  # sha256 of each shard the first time a process opens it
+
+    def __post_init__(self):
+        _check(len(self.manifests) > 0, "manifests", "give at least one {path, weight}")
+        _check(self.max_tokens > 0, "max_tokens", f"must be positive, got {self.max_tokens}")
+        _check(self.oversize in OVERSIZE_POLICIES, "oversize", f"must be one of {', '.join(OVERSIZE_POLICIES)}, "
+               f"got {self.oversize!r}")
+        _check(self.loader_workers >= 0, "loader_workers", f"must be >= 0, got {self.loader_workers}")
+
+
+@dataclass
+class ModelSettings:
+    name: str = "rap_10"  # a rap_model.model.MODEL_CONFIGS entry
+    overrides: dict[str, Any] = field(default_factory=dict)  # ModelConfig fields, e.g. {depth: 12}
+    activation_checkpointing: bool = False
+    attention_backend: str = "auto"
+    cuda_bf16: bool = True  # bf16 autocast of the trunk on CUDA (the output head stays fp32)
+
+    def __post_init__(self):
+        _check(self.name in MODEL_CONFIGS, "name",
+               f"unknown model {self.name!r}; available: {', '.join(MODEL_CONFIGS)}")
+        known = {f.name for f in dataclasses.fields(ModelConfig)} - set(_DATA_DEFINED_MODEL_FIELDS)
+        for key in self.overrides:
+            _check(key not in _DATA_DEFINED_MODEL_FIELDS, f"overrides.{key}",
+                   "is set by the data (the manifests' descriptor) or by model.name, not by an override")
+            _check(key in known, f"overrides.{key}", f"not a model field; known: {', '.join(sorted(known))}")
+
+
+@dataclass
+class OptimSettings:
+    matrix_lr: float = 2e-3  # Muon, hidden 2-D weights (the paper's main text; its supplement says 5e-3)
+    vector_lr: float = 2e-4  # AdamW, biases, norm gains, embeddings, input projection, output head
+    weight_decay: float = 0.0  # the paper states none
+    muon_momentum: float = 0.95
+    adamw_betas: tuple[float, float] = (0.9, 0.999)
+    milestones_epochs: list[int] = field(default_factory=lambda: [200, 240, 280, 320, 360, 400, 500])
+    lr_decay: float = 0.5  # learning rates are multiplied by this at each milestone epoch (halved)
+    warmup_steps: int = 0  # linear warm-up from 0
+    grad_clip: float = 0.5  # max global gradient norm (the reference's); 0 disables clipping
+    ema_decay: float | None = None  # EMA of the weights (e.g. 0.999); exported by default when set
+
+    def __post_init__(self):
+        for key in ("matrix_lr", "vector_lr"):
+            _check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+        _check(self.weight_decay >= 0, "weight_decay", f"must be >= 0, got {self.weight_decay}")
+        _check(0 <= self.muon_momentum < 1, "muon_momentum", f"must be in [0, 1), got {self.muon_momentum}")
+        _check(all(0 <= b < 1 for b in self.adamw_betas), "adamw_betas", f"must be in [0, 1), got {self.adamw_betas}")
+        _check(all(e > 0 for e in self.milestones_epochs), "milestones_epochs", "epochs must be positive")
+        _check(list(self.milestones_epochs) == sorted(set(self.milestones_epochs)), "milestones_epochs",
+               f"must increase strictly, got {self.milestones_epochs}")
+        _check(0 < self.lr_decay <= 1, "lr_decay", f"must be in (0, 1], got {self.lr_decay}")
+        _check(self.warmup_steps >= 0, "warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        _check(self.grad_clip >= 0, "grad_clip", f"must be >= 0, got {self.grad_clip}")
+        _check(self.ema_decay is None or 0 < self.ema_decay < 1, "ema_decay",
+               f"must be in (0, 1) or null, got {self.ema_decay}")
+
+
+@dataclass
+class FlowConfig:
+    time_sampler: str = "u_shaped"  # u_shaped | logit_normal | uniform (rap_model.flow)
+    u_shaped_a: float = 4.0  # density ~ cosh(a (2t - 1)); only for u_shaped
+    t_min: float = 0.01  # times are clamped to [t_min, 1]
+    weighting: str = "token"  # loss average over all tokens ("token", the reference's) or per sample
+
+    def __post_init__(self):
+        _check(self.time_sampler in TIME_SAMPLERS, "time_sampler",
+               f"must be one of {', '.join(TIME_SAMPLERS)}, got {self.time_sampler!r}")
+        _check(self.weighting in WEIGHTINGS, "weighting",
+               f"must be one of {', '.join(WEIGHTINGS)}, got {self.weighting!r}")
+        _check(self.u_shaped_a > 0, "u_shaped_a", f"must be positive, got {self.u_shaped_a}")
+        _check(0 <= self.t_min < 1, "t_min", f"must be in [0, 1), got {self.t_min}")
+
+    def build_sampler(self) -> TimeSampler:
+        options = {"t_min": self.t_min}
+        if self.time_sampler == "u_shaped":
+            options["a"] = self.u_shaped_a
+        return build_time_sampler(self.time_sampler, **options)
+
+
+@dataclass
+class LoopConfig:
+    epochs: int = 600  # past the last learning-rate milestone (500)
+    max_steps: int | None = None  # stop after this many optimizer steps in total (None: run all epochs)
+    micro_batches: int = 1  # planner batches per rank and optimizer step (gradient accumulation)
+    log_every: int = 10  # steps between train records (JSONL, TensorBoard)
+    val_every: int = 1000  # steps between validations (0: only at the end)
+    ckpt_every_steps: int = 1000  # steps between checkpoints (0: only at the end and on preemption)
+    keep_last: int = 3  # training checkpoints kept (older ones are deleted)
+    max_bad_steps: int = 10  # non-finite losses in a row that stop the run (with a diagnostic checkpoint)
+    on_bad_sample: str = "skip"  # a corrupt sample: "skip" (warn, count) or "fail" (stop the run)
+    preempt_exit_timeout_s: float = 120.0  # after a stop signal, exit hard if the clean exit takes longer
+    requeue_on_sigterm: bool = False  # under SLURM, requeue after SIGTERM too (SIGUSR1 always requeues)
+    progress: bool = True  # tqdm bar on rank 0
+    tensorboard: bool = True
+
+    def __post_init__(self):
+        for key in ("epochs", "micro_batches", "log_every", "keep_last", "max_bad_steps"):
+            _check(getattr(self, key) >= 1, key, f"must be >= 1, got {getattr(self, key)}")
+        for key in ("val_every", "ckpt_every_steps"):
+            _check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
+        _check(self.max_steps is None or self.max_steps >= 1, "max_steps",
+               f"must be >= 1 or null, got {self.max_steps}")
+        _check(self.on_bad_sample in BAD_SAMPLE_POLICIES, "on_bad_sample",
+               f"must be one of {', '.join(BAD_SAMPLE_POLICIES)}, got {self.on_bad_sample!r}")
+        _check(self.preempt_exit_timeout_s > 0, "preempt_exit_timeout_s",
+               f"must be positive, got {self.preempt_exit_timeout_s}")
+
+
+@dataclass
+class ValidationConfig:
+    loss_samples: int = 512  # validation samples whose loss is measured (the first ones of the split's fixed order)
+    sampling_samples: int = 32  # of those, samples registered by the rigidity-forcing sampler and scored
+    steps: int = 10  # Euler steps of the sampler
+    n_generations: int = 1  # generations per sample; the most rigid is kept
+    rigidity_forcing: bool = True
+
+    def __post_init__(self):
+        for key in ("loss_samples", "sampling_samples"):
+            _check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
+        for key in ("steps", "n_generations"):
+            _check(getattr(self, key) >= 1, key, f"must be >= 1, got {getattr(self, key)}")
+
+
+@dataclass
+class TrainConfig:
+    data: DataConfig
+    model: ModelSettings = field(default_factory=ModelSettings)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    canonical: CanonicalConfig = field(default_factory=CanonicalConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    seed: int = 0
+    out_dir: str = "runs/default"
+    device: str = "auto"  # auto (CUDA when available) | cpu | cuda
+
+    def __post_init__(self):
+        _check(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        _check(self.device in DEVICES, "device", f"must be one of {', '.join(DEVICES)}, got {self.device!r}")
+
+    def to_dict(self) -> dict:
+        """Plain YAML/JSON-serialisable values (tuples as lists); `config_from_dict` reads it back."""
+        return _plain(dataclasses.asdict(self))
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {key: _plain(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(item) for item in value]
+    return value
+
+
+# --------------------------------------------------------------------------------------------------
+# Building dataclasses from nested dicts, with the key path in every error
+
+
+def config_from_dict(values: dict) -> TrainConfig:
+    """A `TrainConfig` from nested plain values (a parsed YAML file, or `TrainConfig.to_dict()`)."""
+    return _build_dataclass(TrainConfig, values, "")
+
+
+def _build_dataclass(cls, values, path: str):
+    if not isinstance(values, dict):
+        raise ConfigError(f"config key {path or '<root>'}: expected a mapping, got {_describe(values)}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    for key in values:
+        if key not in fields:
+            raise ConfigError(f"config key {_join(path, key)}: unknown; known keys here: {', '.join(fields)}")
+    kwargs = {key: _convert(hints[key], value, _join(path, key)) for key, value in values.items()}
+    missing = [name for name, f in fields.items() if name not in kwargs
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ConfigError(f"config key {_join(path, missing[0])}: required")
+    try:
+        return cls(**kwargs)
+    except ConfigError as error:  # raised by _check with the field's own name: prefix the section
+        message = str(error).removeprefix("config key ")
+        raise ConfigError(f"config key {_join(path, message)}") from None
+    except ValueError as error:  # a rap_model dataclass's own validation
+        raise ConfigError(f"config key {path or '<root>'}: {error}") from None
+
+
+def _convert(hint, value, path: str):
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(inner, value, path)
+    if dataclasses.is_dataclass(hint):
+        return _build_dataclass(hint, value, path)
+    if origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key {path}: expected a list, got {_describe(value)}")
+        return [_convert(args[0], item, f"{path}[{i}]") for i, item in enumerate(value)]
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise ConfigError(f"config key {path}: expected a list of {len(args)} values, got {_describe(value)}")
+        return tuple(_convert(arg, item, f"{path}[{i}]") for i, (arg, item) in enumerate(zip(args, value)))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key {path}: expected a mapping, got {_describe(value)}")
+        return dict(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key {path}: expected true or false, got {_describe(value)}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key {path}: expected an integer, got {_describe(value)}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config key {path}: expected a number, got {_describe(value)}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key {path}: expected a string, got {_describe(value)}")
+        return value
+    if hint is Any:
+        return value
+    raise TypeError(f"config key {path}: unsupported field type {hint!r}")  # a bug in the dataclasses above
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _describe(value) -> str:
+    return "null" if value is None else f"{type(value).__name__} {value!r}"
+
+
+# --------------------------------------------------------------------------------------------------
+# Files and overrides
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`a.b.c=value` -> (["a", "b", "c"], YAML-parsed value)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {text!r}: expected key=value, e.g. loop.max_steps=100")
+    parts = key.strip().split(".")
+    if any(not part for part in parts):
+        raise ConfigError(f"override {text!r}: empty part in the key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"config key {key.strip()}: value {raw!r} is not valid YAML ({_first_line(error)})") from None
+    return parts, value
+
+
+def apply_overrides(values: dict, overrides: list[str]) -> dict:
+    """A copy of nested `values` with each `a.b=v` override set (intermediate mappings are created)."""
+    values = _plain_copy(values)
+    for text in overrides:
+        parts, value = parse_override(text)
+        node = values
+        for depth, part in enumerate(parts[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"config key {'.'.join(parts[:depth + 1])}: is a value, cannot set "
+                                  f"{'.'.join(parts)} inside it")
+            node = child
+        node[parts[-1]] = value
+    return values
+
+
+def _plain_copy(values: dict) -> dict:
+    return {key: _plain_copy(item) if isinstance(item, dict) else item for key, item in values.items()}
+
+
+def read_config_file(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ConfigError(f"config file {path}: cannot read it ({error.strerror})") from None
+    try:
+        values = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        raise ConfigError(f"config file {path}: not valid YAML ({_first_line(error)})") from None
+    if values is None:
+        return {}
+    if not isinstance(values, dict):
+        raise ConfigError(f"config file {path}: expected a mapping at the top level, got {type(values).__name__}")
+    return values
+
+
+def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConfig:
+    """The config of YAML file `path` (None: defaults only) with `overrides` ("a.b=v") applied."""
+    values = read_config_file(path) if path is not None else {}
+    return config_from_dict(apply_overrides(values, list(overrides)))
+
+
+def dump_config(config: TrainConfig) -> str:
+    """YAML text of the config (what a run records in its output folder)."""
+    return yaml.safe_dump(config.to_dict(), sort_keys=False)
+
+
+def _first_line(error: Exception) -> str:
+    return " ".join(str(error).split())

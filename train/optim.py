@@ -1,0 +1,252 @@
+"""Optimization: Muon for the hidden matrices, AdamW for the rest, the step-based lr schedule, EMA.
+
+Parameter groups, by the module that owns a parameter (`param_groups`):
+- "muon": weights of the nn.Linear layers inside `transformer_layers` (attention QKV and output
+  projections, feed-forward, the AdaLN timestep MLPs and modulation heads): torch.optim.Muon with
+  adjust_lr_fn="original" (lr scaled by sqrt(max(1, rows / cols)), the paper's convention), at the
+  matrix lr;
+- "adamw_matrix": nn.Linear weights outside the transformer layers, i.e. the input projection
+  (`encoding_manager.emb_proj`) and the output head (`final_mlp`): AdamW at the vector lr;
+- "adamw_vector": biases, norm gains (LayerNorm affine, the (heads, head_dim) q/k RMS-norm gains,
+  2-D but gains) and the anchor embedding: AdamW at the vector lr, no weight decay.
+A 2-D parameter of any other module type is refused: it must be given a group on purpose.
+
+Learning rates (paper main text): 2e-3 matrix, 2e-4 vector; halved at the start of each milestone
+epoch (the supplement's 200, 240, 280, 320, 360, 400, 500), counted in optimizer steps from
+steps_per_epoch, after an optional linear warm-up. Each param group keeps its `base_lr`, so the
+optimizers' state dicts plus the schedule's step restore the exact lr.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+from rap_model.layers import MultiHeadRMSNorm
+
+GROUPS = ("muon", "adamw_matrix", "adamw_vector")
+PAPER_MILESTONES = (200, 240, 280, 320, 360, 400, 500)
+_VECTOR_MODULES = (nn.LayerNorm, MultiHeadRMSNorm, nn.Embedding)
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    matrix_lr: float = 2e-3  # Muon
+    vector_lr: float = 2e-4  # AdamW
+    weight_decay: float = 0.0  # decoupled; Muon and AdamW matrices only (the paper gives none)
+    momentum: float = 0.95  # Muon (torch default, Keller Jordan's)
+    nesterov: bool = True
+    ns_steps: int = 5  # Newton-Schulz iterations
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+
+    def __post_init__(self):
+        for name in ("matrix_lr", "vector_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"OptimConfig.{name} must be positive, got {getattr(self, name)}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"OptimConfig.weight_decay must be >= 0, got {self.weight_decay}")
+
+
+@dataclass
+class ParamGroups:
+    """Named parameters per group (GROUPS), in model order."""
+
+    groups: dict[str, list[tuple[str, nn.Parameter]]] = field(default_factory=lambda: {g: [] for g in GROUPS})
+
+    def summary(self) -> str:
+        lines = ["optimizer parameter groups:"]
+        for name in GROUPS:
+            members = self.groups[name]
+            count = sum(p.numel() for _, p in members)
+            lines.append(f"  {name:13s} {len(members):4d} tensors {count:12,d} parameters")
+        return "\n".join(lines)
+
+    def counts(self) -> dict[str, tuple[int, int]]:
+        """group -> (tensors, parameters)."""
+        return {name: (len(m), sum(p.numel() for _, p in m)) for name, m in self.groups.items()}
+
+
+def param_groups(model: nn.Module) -> ParamGroups:
+    """Group the trainable parameters of a RAPModel (see the module docstring)."""
+    result = ParamGroups()
+    for module_name, module in model.named_modules():
+        for param_name, param in module.named_parameters(recurse=False):
+            if not param.requires_grad:
+                continue
+            name = f"{module_name}.{param_name}" if module_name else param_name
+            result.groups[_group_of(module_name, module, param_name, param)].append((name, param))
+    return result
+
+
+def _group_of(module_name: str, module: nn.Module, param_name: str, param: nn.Parameter) -> str:
+    hidden = module_name.startswith("transformer_layers.")
+    if isinstance(module, nn.Linear) and param_name == "weight":
+        return "muon" if hidden else "adamw_matrix"
+    if param.ndim <= 1 or isinstance(module, _VECTOR_MODULES):
+        return "adamw_vector"
+    raise ValueError(f"parameter {module_name}.{param_name} {tuple(param.shape)} of a {type(module).__name__}: "
+                     "no optimizer group rule covers it")
+
+
+class Optimizers:
+    """Muon and AdamW stepped together; one state dict for both."""
+
+    def __init__(self, muon: torch.optim.Muon, adamw: torch.optim.AdamW, groups: ParamGroups):
+        self.muon = muon
+        self.adamw = adamw
+        self.groups = groups
+
+    @property
+    def optimizers(self) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
+        return self.muon, self.adamw
+
+    def param_groups(self) -> list[dict]:
+        return [group for opt in self.optimizers for group in opt.param_groups]
+
+    def step(self) -> None:
+        for opt in self.optimizers:
+            opt.step()
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=set_to_none)
+
+    def learning_rates(self) -> dict[str, float]:
+        """group name -> current lr."""
+        return {group["name"]: group["lr"] for group in self.param_groups()}
+
+    def state_dict(self) -> dict:
+        return {"muon": self.muon.state_dict(), "adamw": self.adamw.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        missing = [name for name in ("muon", "adamw") if name not in state]
+        if missing:
+            raise ValueError(f"optimizer state lacks {', '.join(missing)}")
+        self.muon.load_state_dict(state["muon"])
+        self.adamw.load_state_dict(state["adamw"])
+
+
+def build_optimizer(model: nn.Module, config: OptimConfig = OptimConfig()) -> Optimizers:
+    """Muon over the "muon" group, AdamW over the two others. Pass the unwrapped model (not DDP's)."""
+    groups = param_groups(model)
+    if not groups.groups["muon"]:
+        raise ValueError("build_optimizer: the model has no hidden matrices for Muon")
+
+    def params(name: str) -> list[nn.Parameter]:
+        return [p for _, p in groups.groups[name]]
+
+    muon = torch.optim.Muon(
+        [{"params": params("muon"), "name": "muon", "lr": config.matrix_lr, "base_lr": config.matrix_lr}],
+        lr=config.matrix_lr,
+        weight_decay=config.weight_decay,
+        momentum=config.momentum,
+        nesterov=config.nesterov,
+        ns_steps=config.ns_steps,
+        adjust_lr_fn="original",
+    )
+    adamw_groups = [
+        {"params": params("adamw_matrix"), "name": "adamw_matrix", "weight_decay": config.weight_decay},
+        {"params": params("adamw_vector"), "name": "adamw_vector", "weight_decay": 0.0},
+    ]
+    for group in adamw_groups:
+        group.update(lr=config.vector_lr, base_lr=config.vector_lr)
+    adamw = torch.optim.AdamW([g for g in adamw_groups if g["params"]], lr=config.vector_lr,
+                              betas=config.adam_betas, eps=config.adam_eps)
+    return Optimizers(muon, adamw, groups)
+
+
+class LRSchedule:
+    """lr = base_lr * warm-up * gamma ** (milestones passed), per optimizer step.
+
+    The lr of optimizer step s (0-based) is set before that step: construct the schedule (it sets
+    step 0's lr), then after each `optimizers.step()` call `schedule.step()`."""
+
+    def __init__(
+        self,
+        optimizers: Optimizers,
+        steps_per_epoch: int,
+        milestones_epochs: tuple[int, ...] = PAPER_MILESTONES,
+        warmup_steps: int = 0,
+        gamma: float = 0.5,
+    ):
+        self.optimizers = optimizers
+        self._configure(steps_per_epoch, tuple(milestones_epochs), warmup_steps, gamma)
+        self.last_step = 0
+        self._apply()
+
+    def _configure(self, steps_per_epoch: int, milestones: tuple[int, ...], warmup_steps: int, gamma: float) -> None:
+        if not isinstance(steps_per_epoch, int) or steps_per_epoch < 1:
+            raise ValueError(f"LRSchedule: steps_per_epoch must be a positive integer, got {steps_per_epoch!r}")
+        if any(not isinstance(m, int) or m < 0 for m in milestones) or list(milestones) != sorted(milestones):
+            raise ValueError(f"LRSchedule: milestones must be increasing non-negative epochs, got {list(milestones)}")
+        if not isinstance(warmup_steps, int) or warmup_steps < 0:
+            raise ValueError(f"LRSchedule: warmup_steps must be a non-negative integer, got {warmup_steps!r}")
+        if not 0 < gamma <= 1:
+            raise ValueError(f"LRSchedule: gamma must be in (0, 1], got {gamma}")
+        self.steps_per_epoch = steps_per_epoch
+        self.milestones = milestones
+        self.warmup_steps = warmup_steps
+        self.gamma = gamma
+
+    def factor(self, step: int) -> float:
+        """The lr multiplier of optimizer step `step`."""
+        warmup = min(1.0, (step + 1) / self.warmup_steps) if self.warmup_steps else 1.0
+        passed = sum(step >= m * self.steps_per_epoch for m in self.milestones)
+        return warmup * self.gamma**passed
+
+    def step(self) -> None:
+        self.last_step += 1
+        self._apply()
+
+    def _apply(self) -> None:
+        factor = self.factor(self.last_step)
+        for group in self.optimizers.param_groups():
+            group["lr"] = group["base_lr"] * factor
+
+    def state_dict(self) -> dict:
+        return {"last_step": self.last_step, "steps_per_epoch": self.steps_per_epoch,
+                "milestones": list(self.milestones), "warmup_steps": self.warmup_steps, "gamma": self.gamma}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue the saved schedule exactly (its steps_per_epoch included)."""
+        self._configure(state["steps_per_epoch"], tuple(state["milestones"]), state["warmup_steps"], state["gamma"])
+        self.last_step = int(state["last_step"])
+        self._apply()
+
+
+class EMA:
+    """Exponential moving average of a model's weights: avg = decay * avg + (1 - decay) * weights.
+
+    `module` is a full model (a RAPModel for one), so it can be validated or exported as is. The first
+    update copies the weights. Pass the unwrapped model (not DDP's)."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        if not 0 < decay < 1:
+            raise ValueError(f"EMA: decay must be in (0, 1), got {decay}")
+        self.decay = decay
+        self.averaged = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+        self.averaged.requires_grad_(False)
+
+    @property
+    def module(self) -> nn.Module:
+        return self.averaged.module
+
+    @property
+    def updates(self) -> int:
+        return int(self.averaged.n_averaged)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.averaged.update_parameters(model)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "averaged": self.averaged.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["decay"] != self.decay:
+            raise ValueError(f"EMA: the saved average has decay {state['decay']}, this run {self.decay}")
+        self.averaged.load_state_dict(state["averaged"])

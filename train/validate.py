@@ -1,0 +1,196 @@
+"""Validation: the flow-matching loss on validation samples, and registration of a subset scored with
+the paper's metrics.
+
+Samples are canonicalized in inference mode (no random rotation or scale jitter) and packed, in the
+order given, into batches of at most `max_tokens` tokens (a larger sample forms a batch alone). Batch
+b is evaluated by rank b mod world_size with noise seeded by (seed, b), so the numbers do not depend
+on the number of ranks and are comparable between validations of one run.
+
+- loss: the configured weighting ("token": mean over all tokens; "sample": mean of the per-sample
+  means) over the first `loss_samples` samples.
+- sampling: the first `sampling_samples` samples are registered by the Euler sampler with rigidity
+  forcing (`rap_model.sampling`) and their poses lifted to metric ones. On every valid (overlapping)
+  view pair: RE and TE of the relative pose; an edge succeeds below 15 degrees and 2.5 % of the
+  ground-truth registered keypoint cloud's longest bounding-box axis (the paper's thresholds), a
+  sample's graph succeeds when all its edges do. Edge success is pooled over all edges; RE and TE
+  are given as mean and median over edges, TE in the data's metric unit.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from curate.sample_format import ArchiveError, Sample
+from rap_model.canonical import CanonicalConfig, CanonicalSample, canonicalize, lift_poses, pack_samples
+from rap_model.flow import TimeSampler, flow_matching_step
+from rap_model.metrics import DEFAULT_THRESHOLDS, bbox_longest_axis, registered_cloud, relative_pose_errors, valid_edges
+from rap_model.sampling import SamplerConfig, sample_flow
+
+from .config import ValidationConfig
+from .distributed import Distributed
+
+_VALIDATION_STREAM = 0x56414C  # keeps validation noise apart from the training streams of the same seed
+
+
+@dataclass
+class _ValSample:
+    sample: Sample
+    canonical: CanonicalSample
+
+
+@dataclass(frozen=True)
+class EdgeScores:
+    """The scored edges of one registered sample."""
+
+    rotation_error_deg: np.ndarray  # (E,)
+    translation_error: np.ndarray  # (E,) metric
+    normalized_translation_error: np.ndarray  # (E,) / longest bounding-box axis of the GT keypoint cloud
+
+    @property
+    def success(self) -> np.ndarray:
+        return ((self.rotation_error_deg < DEFAULT_THRESHOLDS.rotation_deg)
+                & (self.normalized_translation_error < DEFAULT_THRESHOLDS.translation_ratio))
+
+
+def score_registration(sample: Sample, poses_est: np.ndarray) -> EdgeScores:
+    """RE and TE on the valid edges of `sample` for estimated poses (N, 4, 4) in any global frame."""
+    edges = valid_edges(sample.n_views, np.asarray(sample.meta["overlap"], dtype=np.float64))
+    keypoints = [view.keypoints for view in sample.views()]
+    extent = bbox_longest_axis(registered_cloud(keypoints, sample.poses))
+    re, te = relative_pose_errors(sample.poses, poses_est, edges)
+    return EdgeScores(re, te, te / extent)
+
+
+def validate(
+    model: torch.nn.Module,
+    open_sample: Callable[[int], Sample],
+    ids: Sequence[int],
+    tokens: Sequence[int],
+    *,
+    config: ValidationConfig,
+    canonical: CanonicalConfig,
+    time_sampler: TimeSampler,
+    weighting: str,
+    max_tokens: int,
+    dist: Distributed,
+    seed: int,
+) -> dict[str, float]:
+    """Validation metrics (identical on every rank) of `model` on samples `ids` with token counts
+    `tokens` (for packing), each opened by `open_sample(id)` on the rank that evaluates it.
+
+    Keys: loss, loss_samples, loss_tokens, bad_samples (unreadable, skipped with a warning), and with
+    sampling: edge_success, graph_success, re_mean_deg, re_median_deg, te_mean, te_median,
+    te_norm_median, sampled, edges.
+    """
+    if len(ids) != len(tokens):
+        raise ValueError(f"validate: {len(ids)} sample ids but {len(tokens)} token counts")
+    sampler = SamplerConfig(steps=config.steps, rigidity_forcing=config.rigidity_forcing,
+                            n_generations=config.n_generations)
+    loss_batches = _pack(ids[:config.loss_samples], tokens[:config.loss_samples], max_tokens)
+    sampling_batches = _pack(ids[:config.sampling_samples], tokens[:config.sampling_samples], max_tokens)
+    token_sum = sample_sum = n_tokens = n_samples = bad = 0.0
+    scores: list[EdgeScores] = []
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for b, batch_ids in _mine(loss_batches, dist):
+                batch, skipped = _open(batch_ids, open_sample, canonical)
+                bad += skipped
+                if not batch:
+                    continue
+                packed = pack_samples([item.canonical for item in batch]).to(dist.device)
+                generator = torch.Generator().manual_seed(_seed(seed, 0, b))
+                step = flow_matching_step(model, packed, time_sampler, generator, weighting="token")
+                token_sum += float(step.loss) * packed.n_tokens
+                sample_sum += float(step.per_sample_loss.sum())
+                n_tokens += packed.n_tokens
+                n_samples += packed.n_samples
+            for b, batch_ids in _mine(sampling_batches, dist):
+                batch, skipped = _open(batch_ids, open_sample, canonical)
+                bad += skipped
+                if not batch:
+                    continue
+                packed = pack_samples([item.canonical for item in batch]).to(dist.device)
+                generator = torch.Generator().manual_seed(_seed(seed, 1, b))
+                result = sample_flow(model, packed, sampler, generator)
+                rotations = result.rotations.double().cpu().numpy()
+                translations = result.translations.double().cpu().numpy()
+                view_offsets = packed.cu_sample_views.tolist()
+                for i, item in enumerate(batch):
+                    views = slice(view_offsets[i], view_offsets[i + 1])
+                    poses = lift_poses(item.canonical, rotations[views], translations[views])
+                    scores.append(score_registration(item.sample, poses))
+    finally:
+        model.train(was_training)
+
+    token_sum, sample_sum, n_tokens, n_samples, bad = dist.all_reduce([token_sum, sample_sum, n_tokens, n_samples, bad])
+    metrics = {"loss_samples": n_samples, "loss_tokens": n_tokens, "bad_samples": bad}
+    if n_samples:
+        metrics["loss"] = token_sum / n_tokens if weighting == "token" else sample_sum / n_samples
+    all_scores = [score for part in dist.all_gather_object(scores) for score in part]
+    if all_scores:
+        metrics.update(_summary(all_scores))
+    return metrics
+
+
+def _summary(scores: list[EdgeScores]) -> dict[str, float]:
+    re = np.concatenate([s.rotation_error_deg for s in scores])
+    te = np.concatenate([s.translation_error for s in scores])
+    te_norm = np.concatenate([s.normalized_translation_error for s in scores])
+    success = np.concatenate([s.success for s in scores])
+    return {
+        "edge_success": float(success.mean()),
+        "graph_success": float(np.mean([s.success.all() for s in scores])),
+        "re_mean_deg": float(re.mean()),
+        "re_median_deg": float(np.median(re)),
+        "te_mean": float(te.mean()),
+        "te_median": float(np.median(te)),
+        "te_norm_median": float(np.median(te_norm)),
+        "sampled": float(len(scores)),
+        "edges": float(len(re)),
+    }
+
+
+def _pack(ids: Sequence[int], tokens: Sequence[int], max_tokens: int) -> list[list[int]]:
+    """Greedy packing in the given order; a sample over the budget forms a batch alone."""
+    batches: list[list[int]] = []
+    current: list[int] = []
+    current_tokens = 0
+    for sample_id, count in zip(ids, tokens):
+        if current and current_tokens + count > max_tokens:
+            batches.append(current)
+            current, current_tokens = [], 0
+        current.append(int(sample_id))
+        current_tokens += int(count)
+    if current:
+        batches.append(current)
+    return batches
+
+
+def _open(ids: list[int], open_sample: Callable[[int], Sample],
+          canonical: CanonicalConfig) -> tuple[list[_ValSample], int]:
+    """The readable samples of a batch, canonicalized for inference, and how many were not readable."""
+    items = []
+    for sample_id in ids:
+        try:
+            sample = open_sample(sample_id)
+            views = sample.views()
+            items.append(_ValSample(sample, canonicalize([v.keypoints for v in views], [v.features for v in views],
+                                                         sample.poses, train=False, config=canonical)))
+        except (ArchiveError, ValueError) as error:
+            print(f"rap-train: warning: validation sample {sample_id} skipped: {error}", file=sys.stderr, flush=True)
+    return items, len(ids) - len(items)
+
+
+def _mine(batches: list, dist: Distributed):
+    return ((b, batch) for b, batch in enumerate(batches) if b % dist.world_size == dist.rank)
+
+
+def _seed(seed: int, stream: int, batch: int) -> int:
+    return int(np.random.SeedSequence([seed, _VALIDATION_STREAM, stream, batch]).generate_state(1, np.uint64)[0] >> 1)
