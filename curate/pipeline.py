@@ -15,7 +15,7 @@ import json
 import os
 import time
 import zlib
-from collections import Counter, defaultdict
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -514,10 +514,6 @@ def _json_default(value):
 
 def run_curation(specs: list[SourceSpec], configs: dict[str, CurateConfig], options: RunOptions) -> list[SequenceStats]:
     """Curate every sequence, then write the manifest and the report over the whole output folder."""
-    from .manifest import write_manifest
-    from .report import write_report
-    from .shards import scan_completed
-
     curator = Curator(configs, options)
     curator.check_output_folder()
     stats: list[SequenceStats] = []

@@ -29,3 +29,21 @@ def shared_weights() -> Path:
     if not path.is_dir():
         pytest.skip(f"pretrained descriptor weights not found at {path} (set RAP_SHARED)")
     return path
+
+
+@pytest.fixture(scope="session")
+def curated_synthetic(tmp_path_factory) -> Path:
+    """A small real curation shared by the training tests (read-only: copy it before damaging it).
+
+    14 synthetic scans per sequence (00 train, 01 validation), scan samples of 175-770 keypoints in
+    2-8 views, FPFH 33-d features.
+    """
+    from curate.cli import main as curate_main
+    from curate.synth import LidarModel, write_synthetic
+
+    root = tmp_path_factory.mktemp("curated_synthetic")
+    write_synthetic(root / "recording", frames=14, seed=3, sequences=("00", "01"), lidar=LidarModel(beams=32, columns=900))
+    assert curate_main(["--dataset", "synthetic", "--root", str(root / "recording"), "--out", str(root / "curated"),
+                        "--workers", "1", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
+                        "--no-progress"]) == 0
+    return root / "curated"

@@ -10,11 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from curate.cli import main as curate_main
 from curate.manifest import read_manifest, sample_row, write_manifest
 from curate.sample_format import ArchiveError, encode_sample
 from curate.shards import ShardWriter
-from curate.synth import LidarModel, write_synthetic
 from rap_model.canonical import canonicalize
 from rap_model.geometry import invert_transform, uniform_rotation
 from train.data import (
@@ -33,14 +31,8 @@ RUN_INFO = {"config": {}, "seed": 0, "version": "0.1.0"}
 
 
 @pytest.fixture(scope="module")
-def curated(tmp_path_factory) -> Path:
-    """A small real curation: 14 synthetic scans, FPFH features, train and val splits."""
-    root = tmp_path_factory.mktemp("curated")
-    write_synthetic(root / "recording", frames=14, seed=3, sequences=("00", "01"), lidar=LidarModel(beams=32, columns=900))
-    assert curate_main(["--dataset", "synthetic", "--root", str(root / "recording"), "--out", str(root / "out"),
-                        "--workers", "1", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
-                        "--no-progress"]) == 0
-    return root / "out"
+def curated(curated_synthetic) -> Path:
+    return curated_synthetic
 
 
 def write_archive(directory: Path, count: int, *, descriptor: str = "fpfh", dim: int = 8, per_shard: int = 3,

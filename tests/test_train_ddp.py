@@ -15,8 +15,6 @@ import numpy as np
 import pytest
 import torch
 
-from curate.cli import main as curate_main
-from curate.synth import LidarModel, write_synthetic
 from train.checkpoint import latest_valid_state, list_checkpoints
 from train.config import load_config
 from train.loop import loss_curves, read_metrics, train
@@ -27,15 +25,8 @@ STEPS = 8
 
 
 @pytest.fixture(scope="module")
-def curated(tmp_path_factory) -> Path:
-    """7 train samples of 175-686 keypoints (unequal per rank under any split) and 7 validation ones."""
-    root = tmp_path_factory.mktemp("synthetic")
-    write_synthetic(root / "recording", frames=14, seed=3, sequences=("00", "01"),
-                    lidar=LidarModel(beams=32, columns=900))
-    assert curate_main(["--dataset", "synthetic", "--root", str(root / "recording"), "--out", str(root / "curated"),
-                        "--workers", "1", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
-                        "--no-progress"]) == 0
-    return root / "curated"
+def curated(curated_synthetic) -> Path:
+    return curated_synthetic
 
 
 def overrides(manifest: Path, out_dir: Path, *extra: str) -> list[str]:

@@ -15,9 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from curate.cli import main as curate_main
 from curate.manifest import read_manifest
-from curate.synth import LidarModel, write_synthetic
 from rap_model.checkpoint import CheckpointError
 from train import loop as loop_module
 from train.checkpoint import checkpoint_path, latest_valid_state, list_checkpoints, load_state, save_state
@@ -32,15 +30,8 @@ STEPS = 9  # 3 epochs of 3 steps on the 7 training samples
 
 
 @pytest.fixture(scope="module")
-def curated(tmp_path_factory) -> Path:
-    """7 train (sequence 00) and 7 validation (01) samples, 175-770 keypoints in 2-8 views, FPFH 33-d."""
-    root = tmp_path_factory.mktemp("synthetic")
-    write_synthetic(root / "recording", frames=14, seed=3, sequences=("00", "01"),
-                    lidar=LidarModel(beams=32, columns=900))
-    assert curate_main(["--dataset", "synthetic", "--root", str(root / "recording"), "--out", str(root / "curated"),
-                        "--workers", "1", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
-                        "--no-progress"]) == 0
-    return root / "curated"
+def curated(curated_synthetic) -> Path:
+    return curated_synthetic
 
 
 def overrides(manifest: Path, out_dir: Path, *extra: str) -> list[str]:
