@@ -1,0 +1,189 @@
+"""Benchmark of the local descriptors on a real KITTI scan: descriptors/s, peak memory, profile.
+
+    python bench/descriptors.py                  # MiniSpinNet on CPU (and CUDA when present) vs FPFH
+    python bench/descriptors.py --threads 1      # single-threaded torch
+    python bench/descriptors.py --keypoints 500 --repeats 1
+
+The scan (KITTI 00 frame 0, ~124k points) is downsampled as curation does (voxel v_d = 0.25 m,
+statistical outlier removal) and described at --keypoints farthest-point keypoints on a patch
+radius of 20 v_d. Each configuration runs in a fresh subprocess, so its peak RSS is its own; the
+time is the best of --repeats runs after one warm-up. A profiled run of MiniSpinNet on CPU then
+splits its time into its stages (record_function labels inside the descriptor).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from rap_model.features import KeypointConfig, build_descriptor  # noqa: E402
+from rap_model.features.keypoints import farthest_point_sampling, remove_outliers, voxel_downsample  # noqa: E402
+
+TARGET_RATE, TARGET_PEAK_MB = 300, 2048  # MiniSpinNet on CPU, from the issue
+
+STAGES = (
+    "minispinnet.ball_query",
+    "minispinnet.patches",
+    "minispinnet.voxelize",
+    "minispinnet.point_mlp",
+    "minispinnet.cylindrical_convs",
+    "minispinnet.attention_pool",
+)
+
+
+def shared_dir() -> Path:
+    return Path(os.environ.get("RAP_SHARED", REPO.parent / "shared"))
+
+
+def load_view(keypoints: int) -> tuple[np.ndarray, np.ndarray, int, float]:
+    data = Path(os.environ.get("RAP_TEST_DATA", shared_dir() / "data"))
+    scan = data / "kitti" / "dataset" / "sequences" / "00" / "velodyne" / "000000.bin"
+    if not scan.is_file():
+        raise SystemExit(f"KITTI scan not found at {scan} (set RAP_TEST_DATA or RAP_SHARED)")
+    raw = np.fromfile(scan, dtype=np.float32).reshape(-1, 4)[:, :3]
+    cfg = KeypointConfig(voxel_size=0.25)
+    down = remove_outliers(voxel_downsample(raw, cfg.voxel_size), cfg.outlier_neighbors, cfg.outlier_std_ratio)
+    return down, down[farthest_point_sampling(down, keypoints)], len(raw), cfg.patch_radius
+
+
+def make_descriptor(name: str, device: str):
+    if name == "fpfh":
+        return build_descriptor("fpfh")
+    weights = shared_dir() / "weights" / "buffer_kitti_desc.pth"
+    if not weights.is_file():
+        raise SystemExit(f"MiniSpinNet weights not found at {weights} (set RAP_SHARED)")
+    return build_descriptor("minispinnet", weights=weights, device=device)
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS in /proc/self/status")
+
+
+def worker(args) -> dict:
+    """One configuration in this (fresh) process; prints a JSON line."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    down, keypoints, raw_points, radius = load_view(args.keypoints)
+    desc = make_descriptor(args.descriptor, args.device)
+    cuda = args.device == "cuda"
+    desc.compute(down, keypoints[: min(64, len(keypoints))], radius)  # warm-up (allocations, kernels)
+    if cuda:
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    before = rss_mb()
+    times, cpu_times = [], []
+    for _ in range(args.repeats):
+        start, cpu_start = time.perf_counter(), time.process_time()
+        features = desc.compute(down, keypoints, radius)
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+        cpu_times.append(time.process_time() - cpu_start)
+    assert features.shape == (len(keypoints), desc.dim)
+    result = {
+        "descriptor": desc.name,
+        "device": args.device,
+        "threads": args.threads if desc.name == "minispinnet" else "open3d",
+        "points": len(down),
+        "raw_points": raw_points,
+        "keypoints": len(keypoints),
+        "seconds": min(times),
+        "seconds_median": float(np.median(times)),
+        "cpu_seconds": min(cpu_times),
+        "rss_before_mb": before,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "gpu_peak_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else None,
+    }
+    if args.profile:
+        result["profile"] = profile(desc, down, keypoints, radius)
+    return result
+
+
+def profile(desc, down, keypoints, radius) -> dict:
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    start = time.perf_counter()
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        desc.compute(down, keypoints, radius)
+    total = time.perf_counter() - start
+    stages = {name: 0.0 for name in STAGES}
+    for event in prof.key_averages():
+        if event.key in stages:
+            stages[event.key] = event.cpu_time_total / 1e6
+    stages["total (profiled)"] = total
+    return stages
+
+
+def run_worker(argv: list[str]) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--worker", *argv], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"worker {argv} failed:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--keypoints", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=os.cpu_count())
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--descriptor", default="minispinnet", help=argparse.SUPPRESS)
+    parser.add_argument("--device", default="cpu", help=argparse.SUPPRESS)
+    parser.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return
+
+    import torch
+
+    common = ["--keypoints", str(args.keypoints), "--repeats", str(args.repeats), "--threads", str(args.threads)]
+    configs = [("fpfh", "cpu"), ("minispinnet", "cpu")] + ([("minispinnet", "cuda")] if torch.cuda.is_available() else [])
+    results = [run_worker(common + ["--descriptor", name, "--device", device]) for name, device in configs]
+    fpfh_rate = results[0]["keypoints"] / results[0]["seconds"]
+
+    first = results[0]
+    print(f"KITTI 00/000000: {first['raw_points']} points -> {first['points']} after v_d = 0.25 m; "
+          f"{first['keypoints']} keypoints, radius 5 m; best of {args.repeats}")
+    # desc per CPU-s (process CPU time, all threads) is the number that survives a shared machine.
+    print(f"{'descriptor':<12} {'device':<6} {'threads':>7} {'seconds':>8} {'median':>8} {'desc/s':>8} "
+          f"{'vs FPFH':>8} {'desc/CPU-s':>10} {'peak RSS MB':>12} {'RSS before':>11} {'GPU peak MB':>12}")
+    for r in results:
+        rate = r["keypoints"] / r["seconds"]
+        gpu = f"{r['gpu_peak_mb']:.0f}" if r["gpu_peak_mb"] is not None else "-"
+        print(f"{r['descriptor']:<12} {r['device']:<6} {r['threads']!s:>7} {r['seconds']:>8.2f} {r['seconds_median']:>8.2f} "
+              f"{rate:>8.0f} {rate / fpfh_rate:>8.2f} {r['keypoints'] / r['cpu_seconds']:>10.0f} "
+              f"{r['peak_rss_mb']:>12.0f} {r['rss_before_mb']:>11.0f} {gpu:>12}")
+
+    cpu = next(r for r in results if r["descriptor"] == "minispinnet" and r["device"] == "cpu")
+    cpu_rate = cpu["keypoints"] / cpu["seconds"]
+    met = cpu_rate >= TARGET_RATE and cpu["peak_rss_mb"] < TARGET_PEAK_MB
+    print(f"CPU target (>= {TARGET_RATE} desc/s, peak RSS < {TARGET_PEAK_MB} MB): {'met' if met else 'NOT met'} "
+          f"({cpu_rate:.0f} desc/s, {cpu['peak_rss_mb']:.0f} MB; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+
+    stages = run_worker(common + ["--repeats", "1", "--profile"])["profile"]
+    total = stages.pop("total (profiled)")
+    print(f"\nMiniSpinNet CPU profile ({args.threads} threads, profiled run {total:.2f} s):")
+    for name, seconds in stages.items():
+        print(f"  {name.removeprefix('minispinnet.'):<18} {seconds:7.2f} s  {100 * seconds / total:5.1f} %")
+
+
+if __name__ == "__main__":
+    main()

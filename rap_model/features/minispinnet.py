@@ -1,0 +1,273 @@
+"""MiniSpinNet (BUFFER, CVPR 2023): the paper's learned, rotation-invariant 32-d patch descriptor.
+
+Pure PyTorch on CPU or CUDA. The module and parameter names follow the reference, so the 58
+`Desc.*` entries of a BUFFER / BUFFER-X / RAP weights file load strictly after stripping the prefix.
+Patch geometry (ball query, alignment, spherical voxelization) lives in `minispinnet_geometry`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.profiler import record_function
+
+from .minispinnet_geometry import (
+    ALIGNMENTS,
+    AZIMUTH_BINS,
+    ELEVATION_BINS,
+    RADIAL_BINS,
+    FirstKBallQuery,
+    SphericalVoxelizer,
+    assemble_patches,
+    neighbours_per_patch,
+    normalise_patches,
+)
+
+WEIGHTS_PREFIX = "Desc."
+# The patch-centre convention the released weights were trained with (BUFFER's).
+TRAINED_CONVENTION = "buffer"
+
+
+def _circular_azimuth_pad(x: torch.Tensor) -> torch.Tensor:
+    return torch.cat([x[..., -1:], x, x[..., :1]], dim=-1)
+
+
+class CylindricalConvNet(nn.Module):
+    """(B, 16, 3, 7, 20) cell features -> (B, 32, 7, 20): a Conv3d collapses the 3 shells, then 3x3
+    Conv2d layers on the (elevation, azimuth) cylinder. `ops` indices match the reference.
+
+    Every convolution sees its input padded by 1 circularly in azimuth and with zeros in elevation
+    (not in radius). The zeros are the convolutions' own padding, which is the same result as the
+    reference's explicit zero rows without their copy of the tensor.
+    """
+
+    CHANNELS = (64, 64, 128, 128, 64, 64, 32)
+
+    def __init__(self, in_channels: int = 16, out_channels: int = 32):
+        super().__init__()
+        ops: list[nn.Module] = [
+            nn.Conv3d(in_channels, self.CHANNELS[0], kernel_size=3, padding=(0, 1, 0)),
+            nn.BatchNorm3d(self.CHANNELS[0], affine=False),
+            nn.ReLU(inplace=True),
+        ]
+        for c_in, c_out in zip(self.CHANNELS[:-1], self.CHANNELS[1:]):
+            ops += [
+                nn.Conv2d(c_in, c_out, kernel_size=3, padding=(1, 0)),
+                nn.BatchNorm2d(c_out, affine=False),
+                nn.ReLU(inplace=True),
+            ]
+        ops.append(nn.Conv2d(self.CHANNELS[-1], out_channels, kernel_size=3, padding=(1, 0)))
+        self.ops = nn.ModuleList(ops)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for op in self.ops:
+            if isinstance(op, nn.Conv2d) and x.dim() == 5:
+                x = x.squeeze(2)  # the 3-wide Conv3d left a radius dimension of 1
+            if isinstance(op, (nn.Conv2d, nn.Conv3d)):
+                x = _circular_azimuth_pad(x)
+            x = op(x)
+        return x
+
+
+class MiniSpinNet(nn.Module):
+    """(3, B, 10, 420) voxelized patches (coordinate, patch, sample, cell) -> (B, 32) descriptors."""
+
+    def __init__(self):
+        super().__init__()
+        self.pnt_layer = nn.Sequential(nn.Conv2d(3, 16, kernel_size=1), nn.BatchNorm2d(16), nn.ReLU(inplace=True))
+        self.conv_net = CylindricalConvNet(16, 32)
+        self.pool_layer = nn.Sequential(
+            nn.Conv2d(32, 16, kernel_size=1),
+            nn.BatchNorm2d(16),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(16, 1, kernel_size=1),
+            nn.BatchNorm2d(1),
+            nn.ReLU(inplace=True),
+        )
+
+    def forward(self, samples: torch.Tensor) -> torch.Tensor:
+        # The record_function labels name the stages for bench/descriptors.py's profile.
+        with record_function("minispinnet.point_mlp"):
+            x = self._point_mlp_max(samples)
+        with record_function("minispinnet.cylindrical_convs"):
+            x = x.view(x.shape[0], x.shape[1], RADIAL_BINS, ELEVATION_BINS, AZIMUTH_BINS)
+            x = self.conv_net(x)
+        with record_function("minispinnet.attention_pool"):
+            weights = self.pool_layer(x)
+            return F.normalize((x * weights).mean(dim=(2, 3)), p=2, dim=1)
+
+    def _point_mlp_max(self, samples: torch.Tensor) -> torch.Tensor:
+        """max over samples of ReLU(BN(conv1x1(sample))) -> (B, 16, 420).
+
+        Evaluated as max (or min, for channels whose BatchNorm scale is negative) of the linear map,
+        followed by BatchNorm and ReLU: both are monotone per channel, so this is the same value
+        and does the normalisation on 10x fewer elements.
+        """
+        conv, norm, relu = self.pnt_layer
+        if norm.training:
+            raise RuntimeError("MiniSpinNet runs in evaluation mode only (BatchNorm running statistics)")
+        _, b, s, c = samples.shape
+        linear = torch.addmm(conv.bias[:, None], conv.weight.flatten(1), samples.reshape(3, -1)).view(-1, b, s, c)
+        increasing = norm.weight >= 0
+        extreme = torch.where(increasing[:, None, None], linear.amax(dim=2), linear.amin(dim=2))
+        return relu(norm(extreme.transpose(0, 1).contiguous()[..., None]))[..., 0]
+
+
+def load_minispinnet_weights(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str]:
+    """(state dict with the reference's 58 names, sha256 of the file) from a bare MiniSpinNet state
+    dict or a whole BUFFER / BUFFER-X / RAP model (keys prefixed `Desc.`). Keys are not checked here."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a corrupt or foreign file
+        raise ValueError(f"{path}: cannot read MiniSpinNet weights ({type(err).__name__}: {err})".splitlines()[0]) from err
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise ValueError(f"{path}: not a state dict of tensors (got {type(state).__name__})")
+    if any(k.startswith(WEIGHTS_PREFIX) for k in state):
+        state = {k[len(WEIGHTS_PREFIX):]: v for k, v in state.items() if k.startswith(WEIGHTS_PREFIX)}
+    return state, hashlib.sha256(data).hexdigest()
+
+
+def _load_strict(net: MiniSpinNet, state: dict[str, torch.Tensor], path: str | os.PathLike) -> None:
+    expected = set(net.state_dict())
+    missing, extra = sorted(expected - set(state)), sorted(set(state) - expected)
+    if missing or extra:
+        def show(keys):
+            return ", ".join(keys[:5]) + (f" (+{len(keys) - 5} more)" if len(keys) > 5 else "")
+        parts = ([f"missing {len(missing)}: {show(missing)}"] if missing else []) + (
+            [f"unexpected {len(extra)}: {show(extra)}"] if extra else []
+        )
+        raise ValueError(f"{path}: not MiniSpinNet weights; {'; '.join(parts)}")
+    wrong = [f"{k} {tuple(v.shape)} != {tuple(net.state_dict()[k].shape)}" for k, v in state.items() if v.shape != net.state_dict()[k].shape]
+    if wrong:
+        raise ValueError(f"{path}: MiniSpinNet weights of the wrong shape: {', '.join(wrong[:3])}")
+    net.load_state_dict(state, strict=True)
+
+
+@contextlib.contextmanager
+def _ieee_fp32(device: torch.device):
+    """Full fp32 convolutions and matrix products on CUDA: TF32 (cuDNN's default for convolutions)
+    would change descriptors by ~1e-3, and curated data must not depend on the card it ran on."""
+    if device.type != "cuda":
+        yield
+        return
+    backends = (torch.backends.cudnn.conv, torch.backends.cuda.matmul)
+    previous = [backend.fp32_precision for backend in backends]
+    for backend in backends:
+        backend.fp32_precision = "ieee"
+    try:
+        yield
+    finally:
+        for backend, value in zip(backends, previous):
+            backend.fp32_precision = value
+
+
+class MiniSpinNetDescriptor:
+    """The `Descriptor` interface over MiniSpinNet.
+
+    weights: a weights file (bare 58-key state dict or a whole model with `Desc.` keys), or None for
+        a randomly initialised network (seeded by `init_seed`; for ablations only).
+    convention: patch-centre convention, "buffer" (511 neighbours + the keypoint as centre) or "rap"
+        (512 neighbours, the centre is the last one when the ball is full); None = the convention
+        the released weights were trained with ("buffer").
+    device: torch device; None = CUDA when available, else CPU.
+    chunk_size: keypoints per batch; bounds memory. The patches do not depend on it (one shuffle
+        per view); only the convolution kernels, chosen per batch size, round differently (< 1e-6).
+    align: "z" (cylinder axis = the view's z axis) or "pca" (smallest principal axis of the patch,
+        facing the sensor at the view's origin).
+    """
+
+    name = "minispinnet"
+    dim = 32
+
+    def __init__(
+        self,
+        weights: str | os.PathLike | None = None,
+        convention: str | None = None,
+        device: str | torch.device | None = None,
+        chunk_size: int = 256,
+        align: str = "z",
+        init_seed: int = 0,
+    ):
+        self.convention = TRAINED_CONVENTION if convention is None else convention
+        neighbours_per_patch(self.convention)  # validates
+        if align not in ALIGNMENTS:
+            raise ValueError(f"unknown MiniSpinNet alignment {align!r}; expected one of {ALIGNMENTS}")
+        if int(chunk_size) < 1:
+            raise ValueError(f"MiniSpinNet chunk_size must be >= 1, got {chunk_size}")
+        self.align = align
+        self.chunk_size = int(chunk_size)
+        self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.init_seed = int(init_seed)
+
+        if weights is None:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.init_seed)
+                net = MiniSpinNet()
+            self.weights_sha256 = "random"
+        else:
+            net = MiniSpinNet()
+            state, self.weights_sha256 = load_minispinnet_weights(weights)
+            _load_strict(net, state, weights)
+        self.net = net.to(self.device).eval()
+        self.voxelizer = SphericalVoxelizer(self.device)
+
+    def identity(self) -> dict:
+        identity = {
+            "name": self.name,
+            "dim": self.dim,
+            "weights_sha256": self.weights_sha256,
+            "convention": self.convention,
+            "align": self.align,
+        }
+        if self.weights_sha256 == "random":
+            identity["init_seed"] = self.init_seed
+        return identity
+
+    def compute(self, points: np.ndarray, keypoints: np.ndarray, radius: float, seed: int = 0) -> np.ndarray:
+        points = _as_cloud(points, "points")
+        keypoints = _as_cloud(keypoints, "keypoints")
+        if not (np.isfinite(radius) and radius > 0):
+            raise ValueError(f"MiniSpinNet radius must be a positive finite number, got {radius}")
+        if len(keypoints) == 0:
+            return np.zeros((0, self.dim), np.float32)
+        if len(points) == 0:
+            raise ValueError("MiniSpinNet needs a non-empty point cloud to describe keypoints")
+
+        # One shuffle for the whole view: the first-K ball query then samples each ball uniformly,
+        # and a per-chunk shuffle would make descriptors depend on the chunk size.
+        shuffled = points[np.random.default_rng(seed).permutation(len(points))]
+        with record_function("minispinnet.ball_query"):
+            query = FirstKBallQuery(shuffled, workers=torch.get_num_threads())
+        cloud = torch.from_numpy(shuffled).to(self.device)
+        centres = torch.from_numpy(keypoints).to(self.device)
+        out = []
+        with torch.inference_mode(), _ieee_fp32(self.device):
+            for lo in range(0, len(keypoints), self.chunk_size):
+                hi = lo + self.chunk_size
+                with record_function("minispinnet.ball_query"):
+                    neighbours = query(keypoints[lo:hi], radius, neighbours_per_patch(self.convention))
+                with record_function("minispinnet.patches"):
+                    idx = torch.from_numpy(neighbours).to(self.device)
+                    patches = normalise_patches(assemble_patches(cloud, centres[lo:hi], idx, self.convention), radius, self.align)
+                with record_function("minispinnet.voxelize"):
+                    samples = self.voxelizer(patches, (idx >= 0).sum(dim=1))
+                out.append(self.net(samples).cpu())
+        return torch.cat(out).numpy().astype(np.float32, copy=False)
+
+
+def _as_cloud(array: np.ndarray, what: str) -> np.ndarray:
+    array = np.ascontiguousarray(array, dtype=np.float32)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"MiniSpinNet {what} must have shape (N, 3), got {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"MiniSpinNet {what} contain non-finite coordinates")
+    return array
