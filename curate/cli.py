@@ -4,6 +4,7 @@
            [--workers N] [--seed S] [--config FILE] [--set KEY=VALUE ...] [--on-error fail|skip]
     curate synth --out DIR [--frames N] [--seed S] [--sequences 00 01] [--distorted]
     curate inspect OUT [--key KEY]
+    curate merge OUT TASK_DIR... (one manifest over the folders of SLURM array tasks; see slurm/README.md)
 """
 
 from __future__ import annotations
@@ -154,6 +155,10 @@ def main(argv: list[str] | None = None) -> int:
             return run_synth(argv[1:])
         if argv and argv[0] == "inspect":
             return run_inspect(argv[1:])
+        if argv and argv[0] == "merge":
+            from .merge import merge_main
+
+            return merge_main(argv[1:])
         return run_curate(argv)
     except CurationError as e:
         print(f"curate: error: {e}", file=sys.stderr)

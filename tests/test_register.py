@@ -5,7 +5,7 @@ import torch
 from rap_model.checkpoint import save_checkpoint
 from rap_model.geometry import make_transform, rotation_from_euler
 from rap_model.model import build_model
-from rap_model.register import adaptive_voxel_size, register, register_keypoints
+from rap_model.registration import adaptive_voxel_size, register, register_keypoints
 from rap_model.sampling import SamplerConfig
 
 

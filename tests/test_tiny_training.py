@@ -18,7 +18,7 @@ from rap_model.flow import build_time_sampler, flow_matching_step
 from rap_model.geometry import make_transform, rotation_from_euler
 from rap_model.metrics import bbox_longest_axis, registered_cloud, relative_pose_errors, valid_edges
 from rap_model.model import build_model
-from rap_model.register import register_keypoints
+from rap_model.registration import register_keypoints
 from rap_model.sampling import SamplerConfig, sample_flow
 
 DESCRIPTOR_DIM = 8

@@ -12,7 +12,7 @@ import torch
 from curate.cli import main as curate_main
 from curate.reader import SampleReader
 from rap_model.checkpoint import load_checkpoint
-from rap_model.register import register, register_keypoints
+from rap_model.registration import register, register_keypoints
 from train.cli import export_main, train_main
 from train.loop import read_metrics
 

@@ -206,8 +206,12 @@ class StopSignals:
         return self
 
     def __exit__(self, *exc) -> None:
+        # After a stop under SLURM, the requeue that rank 0 asks for makes SLURM send SIGTERM to every
+        # task while it is already exiting cleanly: keep ignoring the stop signals then, so that all
+        # ranks end with EXIT_PREEMPTED instead of being killed on the way out.
+        ignore = bool(self.code) and "SLURM_JOB_ID" in os.environ
         for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
+            signal.signal(signum, signal.SIG_IGN if ignore else handler)
         self._previous = {}
         if self._timer is not None:
             self._timer.cancel()
