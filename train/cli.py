@@ -2,6 +2,7 @@
 
     rap-train --config FILE [key=value ...] [--resume auto|none|CHECKPOINT]
     rap-export CHECKPOINT --format native|rap --out PATH [--ema | --no-ema]
+    rap-eval MODEL --manifest DIR [--split val] [--samples N] [--steps K] [--generations G]
 
 rap-train
   --config FILE   YAML config (train.config; configs/tiny.yaml and configs/rap_10.yaml are examples);
@@ -27,7 +28,14 @@ rap-export
                   torch.save file); both load with rap_model.checkpoint.load_checkpoint;
   --ema/--no-ema  export the EMA weights (the default when the run kept an EMA) or the raw ones.
 
-Exit codes (both commands): 0 done; 2 bad config, data or checkpoint (one line on stderr);
+rap-eval
+  MODEL           an exported model (native folder or RAP file: anything load_checkpoint reads);
+  --manifest      curated folder(s) or manifest.parquet file(s); the model's descriptor must match;
+  registers the first --samples samples of --split with the rigidity-forcing sampler and prints the
+  flow-matching loss and the paper's multi-view metrics (edge and graph success at 15 degrees /
+  2.5 % of the registered cloud's longest axis, RE and TE).
+
+Exit codes (all commands): 0 done; 2 bad config, data or checkpoint (one line on stderr);
 4 stopped after loop.max_bad_steps non-finite losses in a row (diagnostic checkpoint written);
 75 stopped by a signal after writing a checkpoint (continue with --resume auto); 76 forced exit after
 a signal (continue from the last checkpoint); 130 interrupted; 1 anything else (with a traceback).
@@ -133,6 +141,62 @@ def export_checkpoint(checkpoint: str | Path, format: str, out: str | Path, ema:
         "weights": weights, "training_checkpoint": str(checkpoint), "train_config": state["config"],
         "software_version": state["software_version"]})
     return path, step, weights
+
+
+def evaluate_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rap-eval", description="Register held-back curated samples with an exported "
+                                "model and print the paper's metrics.")
+    p.add_argument("model", type=Path, help="exported model: native folder or RAP checkpoint file")
+    p.add_argument("--manifest", required=True, action="append", type=Path, help="curated folder or manifest (repeatable)")
+    p.add_argument("--split", default="val", choices=["train", "val"])
+    p.add_argument("--samples", type=int, default=32, help="samples to register (the split's first ones)")
+    p.add_argument("--steps", type=int, default=10, help="Euler steps")
+    p.add_argument("--generations", type=int, default=1, help="generations per sample; the most rigid is kept")
+    p.add_argument("--no-rigidity-forcing", action="store_true")
+    p.add_argument("--max-tokens", type=int, default=110_000, help="tokens per batch")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    return p
+
+
+def evaluate_main(argv: list[str] | None = None) -> int:
+    args = evaluate_parser().parse_args(argv)
+    return _guarded("rap-eval", lambda: _evaluate(args))
+
+
+def _evaluate(args) -> int:
+    from rap_model.canonical import CanonicalConfig
+    from rap_model.checkpoint import check_descriptor, load_checkpoint
+    from rap_model.flow import build_time_sampler
+
+    from .config import ValidationConfig
+    from .data import ManifestDataset, SampleIndex
+    from .distributed import init_distributed
+    from .validate import validate
+
+    index = SampleIndex.from_manifests(args.manifest, split=args.split)
+    if len(index) == 0:
+        raise ConfigError(f"{', '.join(map(str, args.manifest))}: no {args.split} samples to evaluate")
+    model = load_checkpoint(args.model)
+    check_descriptor(model.config, index.descriptor_name, index.descriptor_dim)
+    dist = init_distributed(args.device)
+    model.to(dist.device)
+    n = min(args.samples, len(index))
+    config = ValidationConfig(loss_samples=n, sampling_samples=n, steps=args.steps, n_generations=args.generations,
+                              rigidity_forcing=not args.no_rigidity_forcing)
+    metrics = validate(model, ManifestDataset(index, train=False, seed=args.seed).open, list(range(n)),
+                       [int(t) for t in index.tokens[:n]], config=config, canonical=CanonicalConfig(),
+                       time_sampler=build_time_sampler(model.config.time_sampler), weighting="token",
+                       max_tokens=args.max_tokens, dist=dist, seed=args.seed)
+    print(f"rap-eval: {args.model} on {n} {args.split} samples ({int(metrics.get('edges', 0))} valid view pairs), "
+          f"{args.steps} steps, rigidity forcing {'off' if args.no_rigidity_forcing else 'on'}")
+    for name, label in (("loss", "flow-matching loss"), ("edge_success", "edge success"),
+                        ("graph_success", "graph success"), ("re_median_deg", "RE median [deg]"),
+                        ("re_mean_deg", "RE mean [deg]"), ("te_median", "TE median"), ("te_mean", "TE mean"),
+                        ("te_norm_median", "TE median / extent")):
+        if name in metrics:
+            print(f"  {label:<22} {metrics[name]:.4f}")
+    return 0
 
 
 def _guarded(program: str, run) -> int:
