@@ -11,6 +11,7 @@ shard with the same samples an uninterrupted run makes.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -234,7 +235,8 @@ def build_sample(task: tuple) -> tuple[str, dict, dict, dict, float]:
     row = sample_row(split=split, dataset=meta_base["dataset"], sequence=meta_base["sequence"], kind=config.kind,
                      view_sizes=sizes, overlap=overlap, descriptor=meta_base["descriptor"]["name"],
                      descriptor_dim=int(meta_base["descriptor"]["dim"]),
-                     sum_sq_view_tokens=int((sizes.astype(np.int64) ** 2).sum()))
+                     sum_sq_view_tokens=int((sizes.astype(np.int64) ** 2).sum()),
+                     descriptor_id=meta_base["descriptor_id"])
     seconds["encode"] += time.perf_counter() - t0
     return key, members, row, dict(seconds), _peak_rss_mb()
 
@@ -432,6 +434,10 @@ class Curator:
             "descriptor": {**descriptor.identity(), "radius": config.features.patch_radius},
             "source": source.describe(),
         }
+        # Everything that makes two descriptors incomparable (weights hash, convention, patch radius),
+        # as one manifest column, so that training can refuse to mix them.
+        meta_base["descriptor_id"] = hashlib.sha256(
+            json.dumps(meta_base["descriptor"], sort_keys=True, default=str).encode()).hexdigest()[:16]
         tasks = []
         for index, sample in enumerate(result.samples):
             key = sample_key(spec.dataset, spec.sequence, kind, index)

@@ -303,3 +303,23 @@ def test_bad_options_are_refused(curated):
         SampleIndex.from_manifests([curated / "missing"])
     with pytest.raises(ValueError, match="rank"):
         PlanBatchSampler(1).set_plan(plan_for(index, world_size=1, max_tokens=1000))
+
+
+def test_manifests_with_other_descriptor_weights_or_radius_are_refused(curated, tmp_path):
+    """Same descriptor name and dimension, but another descriptor identity (weights, convention or
+    patch radius): curate records it per sample, and the index refuses to mix the two."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    other = tmp_path / "other"
+    shutil.copytree(curated, other)
+    manifest = other / "manifest.parquet"
+    table = pq.read_table(manifest)
+    frame = table.to_pandas()
+    assert frame["descriptor_id"].nunique() == 1
+    frame["descriptor_id"] = "0123456789abcdef"
+    pq.write_table(pa.Table.from_pandas(frame, preserve_index=False).replace_schema_metadata(table.schema.metadata),
+                   manifest)
+    assert SampleIndex.from_manifests([other]).descriptor_name == "fpfh"
+    with pytest.raises(ValueError, match="disagree on the descriptor"):
+        SampleIndex.from_manifests([curated, other])

@@ -101,10 +101,11 @@ class SampleIndex:
             columns["sum_sq"].append(table.column("sum_sq_view_tokens").to_numpy().astype(np.int64))
         mismatched = [(p, d) for p, d in zip(paths, descriptors) if d != descriptors[0]]
         if mismatched:
-            (name0, dim0), (path, (name, dim)) = descriptors[0], mismatched[0]
+            (name0, dim0, id0), (path, (name, dim, id_)) = descriptors[0], mismatched[0]
             raise ValueError(
-                f"manifests disagree on the descriptor: {paths[0]} has {name0} ({dim0}-d), {path} has {name} ({dim}-d); "
-                "a model takes one descriptor, so curate every dataset with the same one"
+                f"manifests disagree on the descriptor: {paths[0]} has {name0} ({dim0}-d, id {id0}), {path} has "
+                f"{name} ({dim}-d, id {id_}); a model takes one descriptor (same weights, convention and patch "
+                "radius), so curate every dataset with the same one"
             )
         return cls(
             manifests=paths,
@@ -138,18 +139,25 @@ def _read_index_columns(path: Path):
     missing = [c for c in _INDEX_COLUMNS if c not in names]
     if missing:
         raise ArchiveError(f"{path}: manifest lacks columns {', '.join(missing)} (written by an older curate? re-curate)")
-    samples, _, _ = read_tables(path, sample_columns=_INDEX_COLUMNS)
+    optional = [c for c in ("descriptor_id",) if c in names]
+    samples, _, _ = read_tables(path, sample_columns=_INDEX_COLUMNS + optional)
     if samples.num_rows == 0:
         raise ArchiveError(f"{path}: the manifest lists no samples")
     return samples
 
 
-def _single_descriptor(path: Path, table) -> tuple[str, int]:
-    pairs = sorted(set(zip(table.column("descriptor").to_pylist(), table.column("descriptor_dim").to_pylist())))
-    if len(pairs) != 1:
-        listed = ", ".join(f"{name} ({dim}-d)" for name, dim in pairs)
+def _single_descriptor(path: Path, table) -> tuple[str, int, str | None]:
+    """(name, dim, id) of the manifest's descriptor; the id (a hash of weights, convention and patch
+    radius, written by curate) is None for archives written without it."""
+    ids = (table.column("descriptor_id").to_pylist() if "descriptor_id" in table.column_names
+           else [None] * table.num_rows)
+    triples = sorted(set(zip(table.column("descriptor").to_pylist(), table.column("descriptor_dim").to_pylist(), ids)),
+                     key=str)
+    if len(triples) != 1:
+        listed = ", ".join(f"{name} ({dim}-d, id {id_})" for name, dim, id_ in triples)
         raise ValueError(f"{path}: samples with different descriptors in one manifest: {listed}")
-    return pairs[0][0], int(pairs[0][1])
+    name, dim, id_ = triples[0]
+    return name, int(dim), id_
 
 
 # --------------------------------------------------------------------------------------------------
