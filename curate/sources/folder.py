@@ -31,7 +31,8 @@ import numpy as np
 
 from ..errors import CurationError, FrameError
 from ..frames import Frame
-from .cloud_io import CLOUD_SUFFIXES, TIME_FIELDS, read_cloud
+from .base import ScanFileSource
+from .cloud_io import CLOUD_SUFFIXES, TIME_FIELDS
 from .poses_io import read_poses, read_times
 
 DEFAULT_SWEEP_PERIOD = 0.1  # s, for a single-frame sequence
@@ -73,7 +74,7 @@ def absolute_point_times(values: np.ndarray, frame_time: float, sweep_period: fl
     )
 
 
-class FolderSource:
+class FolderSource(ScanFileSource):
     """One folder sequence as a FrameSource (see the module docstring for layout and rules)."""
 
     deskewed = False  # unknown for a generic folder; deskewing needs per-point time anyway
@@ -145,35 +146,18 @@ class FolderSource:
             raise CurationError(f"{path}: {len(values)} times for {len(self.scan_files)} scans")
         return values, origin
 
-    def __len__(self) -> int:
-        return len(self.scan_files)
-
-    @property
-    def times(self) -> np.ndarray:
-        return self._times
-
-    @property
-    def poses(self) -> np.ndarray:
-        return self._poses
-
     def read(self, index: int) -> Frame:
-        if not 0 <= index < len(self):
-            raise IndexError(f"sequence {self.sequence}: frame {index} out of range 0..{len(self) - 1}")
-        path = self.scan_files[index]
+        cloud = self._read_scan(index)
         frame_time = float(self._times[index])
-        try:
-            cloud = read_cloud(path)
-            point_time = None
-            if cloud.point_time is not None:
-                try:
-                    point_time = absolute_point_times(cloud.point_time, frame_time, self.sweep_period)
-                except ValueError as e:
-                    raise ValueError(f"{path}: field {cloud.time_field!r}: {e}") from None
-        except ValueError as e:
-            raise FrameError(f"sequence {self.sequence} frame {index}: {e}", self.sequence, index) from None
-        return Frame(
-            index=index, time=frame_time, pose=self._poses[index].copy(), points=cloud.points, point_time=point_time
-        )
+        point_time = None
+        if cloud.point_time is not None:
+            try:
+                point_time = absolute_point_times(cloud.point_time, frame_time, self.sweep_period)
+            except ValueError as e:
+                raise FrameError(f"sequence {self.sequence} frame {index}: {self.scan_files[index]}: field "
+                                 f"{cloud.time_field!r}: {e}", self.sequence, index) from None
+        return Frame(index=index, time=frame_time, pose=self._poses[index].copy(), points=cloud.points,
+                     point_time=point_time)
 
     def describe(self) -> dict:
         return {

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CurationError, FrameError
+from ..errors import CurationError
 from ..frames import Frame
-from .cloud_io import read_cloud
+from .base import ScanFileSource
 from .poses_io import read_poses, read_times
 
 
@@ -69,7 +69,7 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return array
 
 
-class KittiSource:
+class KittiSource(ScanFileSource):
     """One KITTI odometry sequence as a FrameSource.
 
     poses: a KITTI-format (3x4 rows, camera 0) poses file replacing ROOT/poses/XX.txt (e.g. for
@@ -143,31 +143,10 @@ class KittiSource:
             )
         return lidar_poses_from_camera(pose_file.poses, self.tr)
 
-    def __len__(self) -> int:
-        return len(self.scan_files)
-
-    @property
-    def times(self) -> np.ndarray:
-        return self._times
-
-    @property
-    def poses(self) -> np.ndarray:
-        return self._poses
-
     def read(self, index: int) -> Frame:
-        if not 0 <= index < len(self):
-            raise IndexError(f"sequence {self.sequence}: frame {index} out of range 0..{len(self) - 1}")
-        try:
-            cloud = read_cloud(self.scan_files[index])
-        except ValueError as e:
-            raise FrameError(f"sequence {self.sequence} frame {index}: {e}", self.sequence, index) from None
-        return Frame(
-            index=index,
-            time=float(self._times[index]),
-            pose=self._poses[index].copy(),
-            points=cloud.points,
-            point_time=None,
-        )
+        cloud = self._read_scan(index)
+        return Frame(index=index, time=float(self._times[index]), pose=self._poses[index].copy(),
+                     points=cloud.points, point_time=None)
 
     def describe(self) -> dict:
         return {
