@@ -2,11 +2,13 @@
 
 Any sign or convention slip between training (canonicalize with poses -> flow-matching loss) and
 inference (canonicalize without poses -> rigidity-forcing sampler -> lift) shows up as errors of
-tens of degrees or tens of percent. The bounds: RE below 2 degrees and TE below 2.5 % of the
-scene extent (the paper's success threshold). Over sampler seeds this model reaches RE <= 1 degree
-and TE 0.5-2 %: what limits it is a small leak of each view's mean noise into that view's
-translation (a per-view constant costs little in the MSE loss but moves the Kabsch fit), which
-only longer training shrinks.
+tens of degrees or tens of percent. The bounds: RE below 2 degrees on every view pair, TE below 1 %
+of the scene extent averaged over the view pairs (the paper reports mean errors), and every pair
+below the paper's success threshold (2.5 %). With 2400 training steps and the best of 4 generations
+(selected by rigidity RMSE, as at inference) this model reaches, over 8 sampler seeds, RE <= 1.2
+degrees and mean TE 0.42-0.79 % (largest pair 0.99 %). What limits it is a small leak of each view's
+mean noise into that view's translation, which single generations show more (largest pair up to 2 %)
+and only longer training shrinks.
 """
 
 import numpy as np
@@ -23,7 +25,9 @@ from rap_model.sampling import SamplerConfig, sample_flow
 
 DESCRIPTOR_DIM = 8
 MAX_RE_DEG = 2.0
+MAX_MEAN_NORMALIZED_TE = 0.01
 MAX_NORMALIZED_TE = 0.025
+SAMPLER = SamplerConfig(steps=10, rigidity_forcing=True, n_generations=4)
 
 
 def synthetic_sample(seed=0, sizes=(128, 112, 96)):
@@ -57,7 +61,7 @@ def neighbour_distances(points):
     return (distances / distances[:, 0].mean()).astype(np.float32)
 
 
-def train_tiny_model(keypoints, features, poses, steps=1800, seed=0):
+def train_tiny_model(keypoints, features, poses, steps=2400, seed=0):
     """Adam with a one-cycle schedule and the reference's gradient clipping (0.5), on the sample
     canonicalized as at inference. Times are logit-normal: with a single sample the registration
     error is set by the mid-range times where the 10 Euler steps hand over from the condition to
@@ -96,10 +100,10 @@ def trained():
 def test_trained_tiny_model_registers_its_sample(trained):
     keypoints, features, poses, model, last_loss = trained
     assert last_loss < 0.05
-    result = register_keypoints(keypoints, features, model, sampler=SamplerConfig(steps=10, rigidity_forcing=True), seed=0)
+    result = register_keypoints(keypoints, features, model, sampler=SAMPLER, seed=0)
     re, te = relative_errors(poses, result.poses, keypoints)
     assert re.max() < MAX_RE_DEG, re
-    assert te.max() < MAX_NORMALIZED_TE, te
+    assert te.mean() < MAX_MEAN_NORMALIZED_TE and te.max() < MAX_NORMALIZED_TE, te
     # An untrained model of the same shape is far off: the bounds do test the training.
     untrained = build_model("tiny", descriptor_dim=DESCRIPTOR_DIM).eval()
     re0, te0 = relative_errors(poses, register_keypoints(keypoints, features, untrained, seed=0).poses, keypoints)
@@ -110,9 +114,10 @@ def test_trained_tiny_model_registers_its_sample(trained):
 def test_permuting_the_views_only_permutes_the_output(trained):
     keypoints, features, poses, model, _ = trained
     order = [2, 0, 1]
-    permuted = register_keypoints([keypoints[i] for i in order], [features[i] for i in order], model, seed=0)
+    permuted = register_keypoints([keypoints[i] for i in order], [features[i] for i in order], model,
+                                  sampler=SAMPLER, seed=0)
     re, te = relative_errors(poses[order], permuted.poses, [keypoints[i] for i in order])
-    assert re.max() < MAX_RE_DEG and te.max() < MAX_NORMALIZED_TE
+    assert re.max() < MAX_RE_DEG and te.mean() < MAX_MEAN_NORMALIZED_TE and te.max() < MAX_NORMALIZED_TE
 
     # With the noise permuted alongside, the sampler's output is the permuted output.
     sample = canonicalize(keypoints, features)
