@@ -243,7 +243,12 @@ def test_resumption_is_refused_for_other_data_or_another_plan(curated, reference
     state = final_state(reference)
     state["data"]["descriptor_name"], state["data"]["descriptor_dim"] = "minispinnet", 32
     tampered = save_state(state, tmp_path / "tampered.pt")
-    with pytest.raises(CheckpointError, match="trained on descriptor 'minispinnet' .32-d. but the data has 'fpfh'"):
+    with pytest.raises(CheckpointError, match="trained on descriptor 'minispinnet' .32-d, id .*. but the data has 'fpfh'"):
+        train(config_for(curated, tmp_path / "other"), resume=str(tampered))
+    state = final_state(reference)
+    state["data"]["descriptor_id"] = "0123456789abcdef"  # same name and dimension, other weights or radius
+    tampered = save_state(state, tmp_path / "tampered_id.pt")
+    with pytest.raises(CheckpointError, match="id 0123456789abcdef. but the data has 'fpfh'"):
         train(config_for(curated, tmp_path / "other"), resume=str(tampered))
     # a new run into a folder that has checkpoints would mix two runs
     assert train_main(["--config", str(TINY), *overrides(curated, reference)]) == 2

@@ -69,6 +69,7 @@ class SampleIndex:
     tokens: np.ndarray  # (S,) int64 keypoints
     n_views: np.ndarray  # (S,) int32
     sum_sq_view_tokens: np.ndarray  # (S,) int64 sum over views of K_i^2
+    descriptor_id: str | None = None  # hash of the descriptor's weights, convention and patch radius
 
     @classmethod
     def from_manifests(cls, manifests: Sequence[str | Path], split: str | None = "train") -> SampleIndex:
@@ -119,6 +120,7 @@ class SampleIndex:
             tokens=np.concatenate(columns["tokens"]),
             n_views=np.concatenate(columns["n_views"]),
             sum_sq_view_tokens=np.concatenate(columns["sum_sq"]),
+            descriptor_id=descriptors[0][2],
         )
 
     def __len__(self) -> int:

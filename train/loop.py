@@ -353,17 +353,19 @@ class Trainer:
 
     def _data_identity(self) -> dict:
         return {"descriptor_name": self.index.descriptor_name, "descriptor_dim": self.index.descriptor_dim,
+                "descriptor_id": self.index.descriptor_id,
                 "virtual_world_size": len(self.samplers) * self.dist.world_size,
                 "manifests": [str(p) for p in self.index.manifests]}
 
     def restore(self, path: Path, state: dict) -> None:
         """Continue from checkpoint `state` (read from `path`)."""
         saved, current = state["data"], self._data_identity()
-        descriptor = ("descriptor_name", "descriptor_dim")
+        descriptor = ("descriptor_name", "descriptor_dim", "descriptor_id")
         if [saved[k] for k in descriptor] != [current[k] for k in descriptor]:
             raise CheckpointError(f"{path}: trained on descriptor {saved['descriptor_name']!r} "
-                                  f"({saved['descriptor_dim']}-d) but the data has {current['descriptor_name']!r} "
-                                  f"({current['descriptor_dim']}-d); refusing to resume")
+                                  f"({saved['descriptor_dim']}-d, id {saved['descriptor_id']}) but the data has "
+                                  f"{current['descriptor_name']!r} ({current['descriptor_dim']}-d, id "
+                                  f"{current['descriptor_id']}); refusing to resume")
         if saved["virtual_world_size"] != current["virtual_world_size"]:
             raise CheckpointError(
                 f"{path}: planned for {saved['virtual_world_size']} ranks x micro-batches, this run has "
