@@ -14,7 +14,7 @@ WORKERS=$(nproc)
 
 [ -f "$OUT/recording/synthetic.json" ] || curate synth --out "$OUT/recording" --frames 40 --sequences 00 01 --seed 0
 curate --dataset synthetic --root "$OUT/recording" --out "$OUT/curated" --kind both --seed 0 --workers "$WORKERS" \
-       --set submap.search.f_max=8
+       --set submap.search.f_max=8 --set output.store_dense=true
 curate inspect "$OUT/curated"
 
 rap-train --config configs/tiny.yaml --resume auto "data.manifests=[{path: $OUT/curated}]" "out_dir=$OUT/run" \
