@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rap_model.model import RAPModel, build_model  # noqa: E402
+from rap_model.model import RAPModel, build_model, example_inputs  # noqa: E402
 
 # Dense bf16 tensor-core peak, for model FLOP utilisation.
 PEAK_BF16_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
@@ -49,26 +49,7 @@ def draw_samples(rng: np.random.Generator, count: int, views: tuple[int, int], t
 
 
 def packed_batch(view_sizes: list[list[int]], descriptor_dim: int, device: torch.device, seed: int = 0) -> dict:
-    generator = torch.Generator().manual_seed(seed)
-    sizes = [n for sample in view_sizes for n in sample]
-    num_tokens = sum(sizes)
-    anchor = torch.zeros(num_tokens, dtype=torch.bool)
-    start = 0
-    for sample in view_sizes:
-        largest = int(np.argmax(sample))
-        anchor[start + sum(sample[:largest]): start + sum(sample[:largest + 1])] = True
-        start += sum(sample)
-    batch = dict(
-        x_t=torch.randn(num_tokens, 3, generator=generator),
-        t=torch.rand(len(view_sizes), generator=generator),
-        cond=torch.randn(num_tokens, 3, generator=generator) * 0.3,
-        features=torch.randn(num_tokens, descriptor_dim, generator=generator),
-        scales=torch.rand(len(view_sizes), generator=generator) + 0.5,
-        anchor=anchor,
-        cu_views=torch.tensor([0] + sizes).cumsum(0).to(torch.int32),
-        cu_samples=torch.tensor([0] + [sum(s) for s in view_sizes]).cumsum(0).to(torch.int32),
-    )
-    return {name: value.to(device) for name, value in batch.items()}
+    return {name: value.to(device) for name, value in example_inputs(view_sizes, descriptor_dim, seed).items()}
 
 
 @dataclass

@@ -44,7 +44,7 @@ from curate.shards import ShardWriter
 from rap_model.canonical import PackedBatch, canonicalize, pack_samples
 from rap_model.flow import build_time_sampler, flow_matching_step
 from rap_model.geometry import uniform_rotation
-from rap_model.model import build_model
+from rap_model.model import build_model, example_inputs
 from train.data import ManifestDataset, PlanBatchSampler, SampleIndex, build_loader
 from train.optim import build_optimizer
 from train.planner import PlannerConfig, TokenBudgetPlanner
@@ -189,23 +189,10 @@ def bench_loader(out: Path, samples: int, seed: int) -> dict:
 # ---------------------------------------------------------------- 3. optimizer
 
 def random_batch(view_sizes: list[list[int]], descriptor_dim: int, seed: int = 0) -> PackedBatch:
-    generator = torch.Generator().manual_seed(seed)
-    flat = [n for sample in view_sizes for n in sample]
-    tokens = sum(flat)
-    anchor = torch.zeros(tokens, dtype=torch.bool)
-    offset = 0
-    for sample in view_sizes:
-        largest = int(np.argmax(sample))
-        anchor[offset + sum(sample[:largest]): offset + sum(sample[:largest + 1])] = True
-        offset += sum(sample)
+    inputs = example_inputs(view_sizes, descriptor_dim, seed)
     return PackedBatch(
-        cond=torch.randn(tokens, 3, generator=generator) * 0.3,
-        features=torch.rand(tokens, descriptor_dim, generator=generator),
-        x0=torch.randn(tokens, 3, generator=generator) * 0.3,
-        scales=torch.rand(len(view_sizes), generator=generator) + 0.5,
-        anchor=anchor,
-        cu_views=torch.tensor([0] + flat).cumsum(0).to(torch.int32),
-        cu_samples=torch.tensor([0] + [sum(s) for s in view_sizes]).cumsum(0).to(torch.int32),
+        cond=inputs["cond"], features=inputs["features"], x0=inputs["x_t"] * 0.3, scales=inputs["scales"],
+        anchor=inputs["anchor"], cu_views=inputs["cu_views"], cu_samples=inputs["cu_samples"],
         cu_sample_views=torch.tensor([0] + [len(s) for s in view_sizes]).cumsum(0),
     )
 

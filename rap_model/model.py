@@ -280,3 +280,27 @@ class RAPModel(nn.Module):
         devices = {value.device for value in tensors.values()}
         if len(devices) > 1:
             raise ValueError(f"all inputs must be on one device, got {sorted(map(str, devices))}")
+
+
+def example_inputs(view_sizes: list[list[int]], descriptor_dim: int = 32, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random packed forward inputs (the keyword arguments of `RAPModel.forward`) for benchmarks and
+    tests: one list of view sizes per sample; the largest view (the first one on ties) is the anchor."""
+    generator = torch.Generator().manual_seed(seed)
+    sizes = [n for sample in view_sizes for n in sample]
+    num_tokens = sum(sizes)
+    anchor = torch.zeros(num_tokens, dtype=torch.bool)
+    start = 0
+    for sample in view_sizes:
+        largest = max(range(len(sample)), key=lambda i: sample[i])
+        anchor[start + sum(sample[:largest]): start + sum(sample[:largest + 1])] = True
+        start += sum(sample)
+    return dict(
+        x_t=torch.randn(num_tokens, 3, generator=generator),
+        t=torch.rand(len(view_sizes), generator=generator),
+        cond=torch.randn(num_tokens, 3, generator=generator) * 0.3,
+        features=torch.randn(num_tokens, descriptor_dim, generator=generator),
+        scales=torch.rand(len(view_sizes), generator=generator) + 0.5,
+        anchor=anchor,
+        cu_views=torch.tensor([0] + sizes).cumsum(0).to(torch.int32),
+        cu_samples=torch.tensor([0] + [sum(s) for s in view_sizes]).cumsum(0).to(torch.int32),
+    )

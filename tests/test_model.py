@@ -8,32 +8,13 @@ import torch.nn.functional as F
 
 from rap_model.layers import (GEGLU, AdaptiveLayerNorm, MultiHeadRMSNorm, fourier_features,
                               timestep_sinusoid)
-from rap_model.model import MODEL_CONFIGS, ModelConfig, PackedLayout, RAPModel, build_model
+from rap_model.model import MODEL_CONFIGS, ModelConfig, PackedLayout, RAPModel, build_model, example_inputs
 
 requires_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
 
 def make_batch(view_sizes: list[list[int]], descriptor_dim: int = 32, seed: int = 0) -> dict:
-    """Random packed inputs: one list of view sizes per sample; the largest view is the anchor."""
-    generator = torch.Generator().manual_seed(seed)
-    sizes = [n for sample in view_sizes for n in sample]
-    num_tokens = sum(sizes)
-    anchor = torch.zeros(num_tokens, dtype=torch.bool)
-    start = 0
-    for sample in view_sizes:
-        largest = max(range(len(sample)), key=lambda i: sample[i])
-        anchor[start + sum(sample[:largest]): start + sum(sample[:largest + 1])] = True
-        start += sum(sample)
-    return dict(
-        x_t=torch.randn(num_tokens, 3, generator=generator),
-        t=torch.rand(len(view_sizes), generator=generator),
-        cond=torch.randn(num_tokens, 3, generator=generator) * 0.3,
-        features=torch.randn(num_tokens, descriptor_dim, generator=generator),
-        scales=torch.rand(len(view_sizes), generator=generator) + 0.5,
-        anchor=anchor,
-        cu_views=torch.tensor([0] + sizes).cumsum(0).to(torch.int32),
-        cu_samples=torch.tensor([0] + [sum(s) for s in view_sizes]).cumsum(0).to(torch.int32),
-    )
+    return example_inputs(view_sizes, descriptor_dim, seed)
 
 
 def perturbed_model(name: str = "tiny", seed: int = 0, **overrides) -> RAPModel:
