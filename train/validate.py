@@ -99,25 +99,19 @@ def validate(
     model.eval()
     try:
         with torch.no_grad():
-            for b, batch_ids in _mine(loss_batches, dist):
-                batch, skipped = _open(batch_ids, open_sample, canonical)
+            for batch, packed, generator, skipped in _batches(loss_batches, open_sample, canonical, dist, seed, 0):
                 bad += skipped
-                if not batch:
+                if packed is None:
                     continue
-                packed = pack_samples([item.canonical for item in batch]).to(dist.device)
-                generator = torch.Generator().manual_seed(_seed(seed, 0, b))
                 step = flow_matching_step(model, packed, time_sampler, generator, weighting="token")
                 token_sum += float(step.loss) * packed.n_tokens
                 sample_sum += float(step.per_sample_loss.sum())
                 n_tokens += packed.n_tokens
                 n_samples += packed.n_samples
-            for b, batch_ids in _mine(sampling_batches, dist):
-                batch, skipped = _open(batch_ids, open_sample, canonical)
+            for batch, packed, generator, skipped in _batches(sampling_batches, open_sample, canonical, dist, seed, 1):
                 bad += skipped
-                if not batch:
+                if packed is None:
                     continue
-                packed = pack_samples([item.canonical for item in batch]).to(dist.device)
-                generator = torch.Generator().manual_seed(_seed(seed, 1, b))
                 result = sample_flow(model, packed, sampler, generator)
                 rotations = result.rotations.double().cpu().numpy()
                 translations = result.translations.double().cpu().numpy()
@@ -186,6 +180,16 @@ def _open(ids: list[int], open_sample: Callable[[int], Sample],
         except (ArchiveError, ValueError) as error:
             print(f"rap-train: warning: validation sample {sample_id} skipped: {error}", file=sys.stderr, flush=True)
     return items, len(ids) - len(items)
+
+
+def _batches(batches: list, open_sample: Callable[[int], Sample], canonical: CanonicalConfig, dist: Distributed,
+             seed: int, stream: int):
+    """This rank's batches: (readable samples, their packed batch on the device or None when none is
+    readable, the batch's noise generator, the number of unreadable samples)."""
+    for b, batch_ids in _mine(batches, dist):
+        batch, skipped = _open(batch_ids, open_sample, canonical)
+        packed = pack_samples([item.canonical for item in batch]).to(dist.device) if batch else None
+        yield batch, packed, torch.Generator().manual_seed(_seed(seed, stream, b)), skipped
 
 
 def _mine(batches: list, dist: Distributed):
