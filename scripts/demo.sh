@@ -9,7 +9,7 @@
 # Usage: bash scripts/demo.sh [OUT_DIR]   (default demo_out; re-running resumes / reuses what is there)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+source scripts/setup.sh   # the virtualenv: the CLIs below run inside it
 OUT=${1:-demo_out}
 WORKERS=$(nproc)
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Set up and run the whole test suite.
+# Set up (scripts/setup.sh: the virtualenv) and run the whole test suite inside it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+source scripts/setup.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-exec ${PYTHON:-python3} -m pytest -q "$@"
+exec python -m pytest -q "$@"
