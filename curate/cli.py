@@ -2,6 +2,9 @@
 
     curate --dataset kitti --root PATH --out PATH [--sequences 00 05] [--kind scan|submap|both]
            [--workers N] [--seed S] [--config FILE] [--set KEY=VALUE ...] [--on-error fail|skip]
+    curate --dataset folder --root SCANS --poses poses.txt --out PATH [--times FILE] [--name NAME]
+           (a folder of .pcd/.ply/.bin/.npy scans, or a folder of such folders; see curate/sources/folder.py)
+    curate --dataset rosbag|mcap --root RECORDING --out PATH [--topic T] [--pose-source auto|tf|topic|file|kiss-icp]
     curate synth --out DIR [--frames N] [--seed S] [--sequences 00 01] [--distorted]
     curate synth --container rosbag1|ros2-sqlite3|ros2-mcap|mcap --out PATH [--layout NAME] [--stamp-at end|start]
                  [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth_bags.py)
@@ -13,20 +16,32 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 
 from .config import KINDS, build_config, for_kind, load_yaml_overrides, parse_assignments
 from .errors import CurationError
 
+DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 
 def curate_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="curate", description="Curate multi-view registration samples from recordings.",
-                                epilog="`curate synth --help` writes the embedded synthetic recording.")
-    p.add_argument("--dataset", default="kitti", help="dataset preset from manifests/datasets.yaml (kitti, synthetic, ...)")
+    p = argparse.ArgumentParser(
+        prog="curate", description="Curate multi-view registration samples from recordings.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n"
+               "  curate --dataset kitti --root /data/kitti/dataset --out OUT\n"
+               "  curate --dataset folder --root SCANS --poses poses.txt --out OUT   # your own scans\n"
+               "  curate --dataset rosbag --root run.bag --out OUT --topic /points\n"
+               "`curate synth --help` writes the embedded synthetic recording; `curate inspect OUT` summarizes one.")
+    p.add_argument("--dataset", default="kitti",
+                   help="dataset preset from manifests/datasets.yaml (kitti, folder, rosbag, mcap, synthetic, ...)")
+    p.add_argument("--name", default=None,
+                   help="dataset name recorded in the samples and their keys (default: the --dataset preset's)")
     p.add_argument("--source", default=None,
                    help="recording layout when it differs from the dataset preset's: kitti | folder | rosbag | mcap")
-    p.add_argument("--root", required=True, type=Path, help="recording root (KITTI: the dataset/ folder)")
+    p.add_argument("--root", required=True, type=Path,
+                   help="recording root (KITTI: the dataset/ folder; folder: one folder of scans or a folder of them)")
     p.add_argument("--out", required=True, type=Path, help="output folder (shards, manifest, report)")
     p.add_argument("--sequences", nargs="+", default=None, help="sequences to curate (default: all)")
     p.add_argument("--kind", choices=[*KINDS, "both"], default="scan")
@@ -36,8 +51,12 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None, help="YAML file of config overrides")
     p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config value, e.g. --set search.d_max=50 or --set submap.search.f_max=20 (repeatable)")
-    p.add_argument("--poses", default=None, help="poses file for a sequence without ground truth (KITTI 3x4, TUM or 4x4)")
-    p.add_argument("--times", default=None, help="frame times file (folder sources)")
+    p.add_argument("--poses", default=None,
+                   help="poses file of one sequence: KITTI 3x4 rows or 4x4 matrices (.txt or .npy; one per scan), "
+                        "or TUM (matched to the scans by time)")
+    p.add_argument("--times", default=None,
+                   help="frame times, one per scan and line (folder sources; optional: also taken from times.txt or "
+                        "from scans named by their timestamps)")
     bags = p.add_argument_group("robot recordings (--source rosbag | mcap)")
     bags.add_argument("--topic", default=None, help="PointCloud2 topic (default: the recording's only one)")
     bags.add_argument("--pose-source", default=None, choices=["auto", "tf", "topic", "file", "kiss-icp"],
@@ -96,6 +115,8 @@ def _configs(args) -> dict:
         flags: dict = {}
         if args.seed is not None:
             flags["seed"] = args.seed
+        if args.name is not None:
+            flags["dataset"] = args.name
         if args.descriptor is not None:
             flags.setdefault("descriptor", {})["name"] = args.descriptor
         if args.descriptor_weights is not None:
@@ -118,6 +139,8 @@ def run_curate(argv: list[str]) -> int:
     from .sources import layout_of, list_sequences
 
     args = curate_parser().parse_args(argv)
+    if args.name is not None and not DATASET_NAME.fullmatch(args.name):
+        raise CurationError(f"--name {args.name!r}: use letters, digits, '-' and '_' (it names shards and keys)")
     configs = _configs(args)
     layout = layout_of(args.dataset, next(iter(configs.values())).recording.source)
     available = list_sequences(layout, args.root)
@@ -127,7 +150,9 @@ def run_curate(argv: list[str]) -> int:
         raise CurationError(f"{args.root}: unknown sequence {unknown[0]!r}; available: {', '.join(available) or 'none'}")
     if args.poses is not None and len(sequences) != 1:
         raise CurationError("--poses gives the poses of one sequence: name it with --sequences")
-    specs = [SourceSpec(args.dataset, layout, str(args.root), s, args.poses, args.times) for s in sequences]
+    point_time = any(c.deskew.mode != "off" for c in configs.values())
+    specs = [SourceSpec(args.name or args.dataset, layout, str(args.root), s, args.poses, args.times,
+                        point_time=point_time) for s in sequences]
     options = RunOptions(out=args.out, workers=max(1, args.workers), threads_per_worker=max(1, args.threads_per_worker),
                          on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress)
     stats = run_curation(specs, configs, options)

@@ -15,7 +15,7 @@ import numpy as np
 @dataclass
 class Frame:
     index: int  # position in the sequence (0-based)
-    time: float  # frame timestamp [s]
+    time: float  # frame timestamp [s]; NaN where the recording has no frame times
     pose: np.ndarray  # (4, 4) float64, world-from-sensor at the frame time (end of sweep after deskew)
     points: np.ndarray  # (P, 3) float32 in the sensor frame
     point_time: np.ndarray | None = None  # (P,) float64 absolute time [s] of each point, when recorded
@@ -32,8 +32,9 @@ class FrameSource(Protocol):
     def __len__(self) -> int: ...
 
     @property
-    def times(self) -> np.ndarray:
-        """(M,) float64 frame timestamps [s]."""
+    def times(self) -> np.ndarray | None:
+        """(M,) float64 frame timestamps [s]; None for a recording without them (a folder of scans):
+        keyframes then need keyframes.min_time = 0, and nothing can be deskewed."""
         ...
 
     @property

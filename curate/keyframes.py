@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import KeyframeConfig
+from .errors import CurationError
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
@@ -18,12 +19,19 @@ def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
-def select_keyframes(poses: np.ndarray, times: np.ndarray, cfg: KeyframeConfig) -> np.ndarray:
+def select_keyframes(poses: np.ndarray, times: np.ndarray | None, cfg: KeyframeConfig) -> np.ndarray:
     """Indices (int64, ascending, starting with 0) of the keyframes of a sequence of M frames.
 
-    poses: (M, 4, 4) world-from-sensor; times: (M,) seconds.
+    poses: (M, 4, 4) world-from-sensor; times: (M,) seconds, or None where the recording has none
+    (then min_time must be 0).
     """
     poses = np.asarray(poses, dtype=np.float64)
+    if times is None:
+        if cfg.min_time > 0:
+            raise CurationError(f"keyframes.min_time is {cfg.min_time} s but the recording has no frame times: "
+                                f"give them (a folder of scans: --times FILE, a times.txt beside the scans, or "
+                                f"scans named by their timestamps) or --set keyframes.min_time=0")
+        times = np.zeros(len(poses))
     times = np.asarray(times, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
         raise ValueError(f"keyframes: poses must have shape (M, 4, 4), got {poses.shape}")

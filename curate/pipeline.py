@@ -38,7 +38,7 @@ from .sources import RECORDING_LAYOUTS, open_source
 class SourceSpec:
     """How a worker process opens the recording (sources are re-opened per process, not pickled)."""
 
-    dataset: str  # preset name, recorded in the samples and their keys
+    dataset: str  # the dataset name recorded in the samples and their keys (the preset's, or --name)
     layout: str  # how the recording is stored (curate.sources.layout_of)
     root: str
     sequence: str
@@ -46,10 +46,12 @@ class SourceSpec:
     times: str | None = None
     recording: RecordingConfig | None = None  # robot recordings: how they are read
     index: str | None = None  # robot recordings: the saved RecordingIndex (set by prepare_recording)
+    point_time: bool = True  # False when deskewing is off: per-point time is not read
 
     def open(self):
         return open_source(self.dataset, self.root, self.sequence, layout=self.layout, poses=self.poses,
-                           times=self.times, index=self.index, recording=self.recording)
+                           times=self.times, index=self.index, recording=self.recording,
+                           point_time=self.point_time)
 
 
 def prepare_recording(spec: SourceSpec, config: CurateConfig, out: Path, threads: int, progress: bool) -> SourceSpec:
@@ -92,7 +94,7 @@ class SequenceStats:
     seconds: dict = field(default_factory=dict)  # stage -> seconds (summed over workers)
     wall_seconds: float = 0.0
     peak_worker_rss_mb: float = 0.0  # largest resident set of any process that did per-frame work
-    dropped_scans: dict = field(default_factory=dict)  # robot recordings: reason -> scan messages left out
+    dropped_scans: dict = field(default_factory=dict)  # reason -> scans left out (outside the trajectory, ...)
 
     @property
     def name(self) -> str:
@@ -387,7 +389,7 @@ class Curator:
                 stats.seconds["keyframes"] = t_keyframes
                 if spec.index is not None:
                     stats.seconds["recording index"] = t_index
-                    stats.dropped_scans = source.describe()["dropped"]
+                stats.dropped_scans = source.describe().get("dropped", {})
                 stats.wall_seconds = time.perf_counter() - wall
                 self._write_state(shard_prefix(spec.dataset, spec.sequence, kind), "done", stats.__dict__)
                 results.append(stats)

@@ -196,6 +196,15 @@ synthetic:
   validation: ["01"]
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25}
   submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25}
+# A user's own folder of scans (`curate --dataset folder --root SCANS --poses FILE`: one folder of .pcd/.ply/.bin/.npy
+# clouds, or a folder of such folders, plus a KITTI, 4x4 or TUM poses file; curate.sources.folder): KITTI's
+# outdoor parameters, in-sequence validation as for datasets without benchmark sequences.
+folder:
+  scenario: "A folder of scans with poses"
+  sensor: "any LiDAR"
+  validation_fraction: 0.1
+  scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25}
 # Generic robot recordings (`curate --dataset rosbag | mcap`): a user's own LiDAR bags, curated with KITTI's
 # outdoor parameters; in-sequence validation as for datasets without benchmark sequences.
 rosbag:

@@ -428,20 +428,21 @@ def test_folder_source_bad_point_times(tmp_path):
 
 def test_folder_source_times_and_poses_options(tmp_path):
     times = 100.0 + 0.1 * np.arange(3)
-    make_folder(tmp_path, "npy", "tum", times)
+    poses = make_folder(tmp_path, "npy", "tum", times)
     other = tmp_path / "other_times.txt"
-    other.write_text("1.0\n2.0\n3.0\n")
-    source = open_source("folder", tmp_path, "run1", times=other)  # an explicit times file wins over TUM's
-    np.testing.assert_allclose(source.times, [1.0, 2.0, 3.0])
+    other.write_text("100.05\n100.1\n100.15\n")
+    source = open_source("folder", tmp_path, "run1", times=other)  # TUM poses are matched to the scans' times
+    np.testing.assert_allclose(source.times, [100.05, 100.1, 100.15])
+    np.testing.assert_allclose(source.poses[1], poses[1], atol=1e-9)
     other.write_text("1.0\n2.0\n")
     with pytest.raises(CurationError, match="2 times for 3 scans"):
         open_source("folder", tmp_path, "run1", times=other)
     kitti_poses = tmp_path / "kitti_poses.txt"
     kitti_poses.write_text(kitti_text(random_poses(np.random.default_rng(6), 3)))
-    with pytest.raises(CurationError, match="no frame times"):
-        open_source("folder", tmp_path, "run1", poses=kitti_poses)  # no times.txt, not TUM
+    source = open_source("folder", tmp_path, "run1", poses=kitti_poses)  # no times.txt, not TUM: no frame times
+    assert source.times is None and source.describe()["times_source"] == "none" and len(source) == 3
     kitti_poses.write_text(kitti_text(random_poses(np.random.default_rng(6), 2)))
-    with pytest.raises(CurationError, match="2 poses for 3 scans"):
+    with pytest.raises(CurationError, match=r"2 poses \(kitti, one per scan\) for 3 scans"):
         open_source("folder", tmp_path, "run1", poses=kitti_poses)
     with pytest.raises(CurationError, match="poses file not found"):
         open_source("folder", tmp_path, "run1", poses=tmp_path / "missing.txt")

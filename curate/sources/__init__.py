@@ -1,6 +1,6 @@
 """Recording readers: every source is a curate.frames.FrameSource, chosen by its layout.
 
-- "folder": FolderSource (ROOT/SEQ/ of clouds + poses file);
+- "folder": FolderSource (ROOT, or each ROOT/SEQ/, a folder of clouds + a poses file);
 - "rosbag", "mcap": RecordingSource (ROS1 bags, ROS2 bag folders, bare MCAP; curate.sources.bags),
   read from the RecordingIndex that `prepare_recording` builds once per recording;
 - "synthetic": what `curate synth` wrote to ROOT, as its ROOT/synthetic.json says: the KITTI layout
@@ -49,9 +49,11 @@ def open_source(
     times: str | Path | None = None,
     index: str | Path | None = None,
     recording=None,
+    point_time: bool = True,
 ) -> FrameSource:
-    """dataset: the preset name recorded in the samples; layout: how the recording is stored
-    (default: layout_of(dataset, None)); index and recording: for the rosbag and mcap layouts."""
+    """dataset: the name recorded in the samples; layout: how the recording is stored (default:
+    layout_of(dataset, None)); index and recording: for the rosbag and mcap layouts; point_time=False:
+    folder sources leave per-point time unread (deskewing is off)."""
     root = Path(root)
     layout = layout or layout_of(dataset, None)
     if layout in RECORDING_LAYOUTS:
@@ -61,9 +63,10 @@ def open_source(
             raise CurationError(f"{root}: a {layout} recording is read from its index (curate.sources.bags.index)")
         return RecordingSource(index, dataset=dataset, layout=layout, recording=recording)
     if layout == "folder":
-        return FolderSource(root, sequence, dataset=dataset, poses=poses, times=times)
+        return FolderSource(root, sequence, dataset=dataset, poses=poses, times=times, point_time=point_time)
     if layout == "synthetic" and synthetic_layout(root) == "folder":
-        return FolderSource(root / "sequences", sequence, dataset=dataset, poses=poses, times=times)
+        return FolderSource(root / "sequences", sequence, dataset=dataset, poses=poses, times=times,
+                            point_time=point_time)
     return KittiSource(root, sequence, dataset=dataset, poses=poses, times=times)
 
 

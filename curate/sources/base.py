@@ -11,17 +11,18 @@ from .cloud_io import Cloud, read_cloud
 
 
 class PosedFrames:
-    """Frame i has time `_times[i]` and pose `_poses[i]`; the trajectory is the frames' own poses."""
+    """Frame i has time `_times[i]` (None: the recording has no frame times) and pose `_poses[i]`; the
+    trajectory is the frames' own poses."""
 
     sequence: str
-    _times: np.ndarray
+    _times: np.ndarray | None
     _poses: np.ndarray
 
     def __len__(self) -> int:
-        return len(self._times)
+        return len(self._poses)
 
     @property
-    def times(self) -> np.ndarray:
+    def times(self) -> np.ndarray | None:
         return self._times
 
     @property

@@ -4,7 +4,8 @@ Formats, detected from the number of values per line (blank lines and `#` commen
 - "kitti":     12 values, a row-major 3x4 matrix [R | t] per line (KITTI odometry poses/XX.txt);
 - "tum":        8 values, `time x y z qx qy qz qw` per line (TUM RGB-D); the file also gives frame times;
 - "matrix16":  16 values, a row-major 4x4 matrix per line;
-- "matrix4x4":  4 values, a 4x4 matrix spread over 4 consecutive lines.
+- "matrix4x4":  4 values, a 4x4 matrix spread over 4 consecutive lines;
+- "npy":       a `.npy` array of shape (M, 4, 4), (M, 3, 4), (M, 16) or (M, 12) (read without pickle).
 Every pose is world-from-sensor. Files are read with their own one-line errors (ValueError naming the
 file and line); the sources turn them into CurationError.
 """
@@ -83,17 +84,46 @@ def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
     return np.where(q[..., 3:4] < 0, -q, q)
 
 
-def _check_rotations(poses: np.ndarray, path: Path, lines: list[int]) -> None:
+def _check_rigid(poses: np.ndarray, where: list[str]) -> None:
+    """where[i]: the file (and line) of pose i, for the error."""
+    bottom = np.abs(poses[:, 3, :] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
+    if (bottom > 1e-9).any():
+        bad = int(np.argmax(bottom > 1e-9))
+        raise ValueError(f"{where[bad]}: pose {bad} does not end in the row 0 0 0 1")
     r = poses[:, :3, :3]
     orthogonality = np.abs(np.swapaxes(r, 1, 2) @ r - np.eye(3)).max(axis=(1, 2))
     bad = np.flatnonzero((orthogonality > ROTATION_TOLERANCE) | (np.abs(np.linalg.det(r) - 1) > ROTATION_TOLERANCE))
     if bad.size:
-        raise ValueError(f"{path}:{lines[bad[0]]}: pose {bad[0]} has no rotation matrix (R^T R != I or det R != 1)")
+        raise ValueError(f"{where[bad[0]]}: pose {bad[0]} has no rotation matrix (R^T R != I or det R != 1)")
+
+
+def _read_npy_poses(path: Path) -> PoseFile:
+    try:
+        values = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable .npy array ({e})") from None
+    if values.ndim == 2 and values.shape[1] in (12, 16):
+        values = values.reshape(len(values), -1, 4)
+    if values.ndim != 3 or values.shape[1:] not in ((4, 4), (3, 4)) or not np.issubdtype(values.dtype, np.number):
+        raise ValueError(f"{path}: array of shape {values.shape} ({values.dtype}); expected poses of shape "
+                         f"(M, 4, 4), (M, 3, 4), (M, 16) or (M, 12)")
+    if len(values) == 0:
+        raise ValueError(f"{path}: no poses")
+    values = values.astype(np.float64)
+    finite = np.isfinite(values).all(axis=(1, 2))
+    if not finite.all():
+        raise ValueError(f"{path}: pose {int(np.argmin(finite))} has a non-finite value")
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    poses[:, : values.shape[1], :] = values
+    _check_rigid(poses, [str(path)] * len(poses))
+    return PoseFile(path=path, format="npy", poses=poses, times=None)
 
 
 def read_poses(path: str | Path) -> PoseFile:
     """Read a poses file in any of the formats above; the format is detected and reported."""
     path = Path(path)
+    if path.suffix.lower() == ".npy":
+        return _read_npy_poses(path)
     rows = _numeric_lines(path)
     if not rows:
         raise ValueError(f"{path}: no poses")
@@ -131,12 +161,7 @@ def read_poses(path: str | Path) -> PoseFile:
         poses = np.tile(np.eye(4), (len(values), 1, 1))
         poses[:, :3, :3] = quaternion_to_matrix(values[:, 4:8])
         poses[:, :3, 3] = values[:, 1:4]
-    if fmt in ("matrix16", "matrix4x4"):
-        bottom = np.abs(poses[:, 3, :] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
-        if (bottom > 1e-9).any():
-            bad = int(np.argmax(bottom > 1e-9))
-            raise ValueError(f"{path}:{lines[bad]}: pose {bad} does not end in the row 0 0 0 1")
-    _check_rotations(poses, path, lines)
+    _check_rigid(poses, [f"{path}:{n}" for n in lines])
     return PoseFile(path=path, format=fmt, poses=poses, times=times)
 
 

@@ -24,7 +24,8 @@ from tqdm import tqdm
 from ...errors import CurationError
 from .container import header_stamp, ns_to_seconds, open_container
 from .files import RecordingFiles
-from .poses import POSE_MSGTYPES, PoseSamples, Trajectory, file_trajectory, tf_trajectory, topic_trajectory
+from ..trajectory import Trajectory
+from .poses import POSE_MSGTYPES, PoseSamples, file_trajectory, tf_trajectory, topic_trajectory
 from .transforms import TransformBuffer
 
 INDEX_VERSION = 1
@@ -198,9 +199,7 @@ def build_index(files: RecordingFiles, recording, *, poses_file: str | None, odo
             trajectory = _odometry(reader, topic, msgtype, recording, sweep_period, odometry, len(message_stamps), progress)
         covered = trajectory.covers(times)
         if not covered.any():
-            raise CurationError(f"{where}: no scan lies within the trajectory ({trajectory.origin['from']}: "
-                                f"{trajectory.times[0]:.3f} .. {trajectory.times[-1]:.3f} s; scans "
-                                f"{times[0]:.3f} .. {times[-1]:.3f} s: another clock?)")
+            raise CurationError(trajectory.clock_mismatch(where, times))
         dropped = {"duplicate_stamp": int((~unique).sum()), "outside_trajectory": int((~covered).sum())}
         for reason, count in dropped.items():
             if count:

@@ -13,7 +13,7 @@ from typing import Iterable
 import numpy as np
 from tqdm import tqdm
 
-from .poses import Trajectory
+from ..trajectory import Trajectory
 
 
 def kiss_icp_config(max_range: float, min_range: float, deskew: bool, threads: int):

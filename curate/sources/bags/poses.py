@@ -16,32 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...deskew import increasing_samples, interpolate_pose
 from ...errors import CurationError
 from ..poses_io import read_poses
+from ..trajectory import Trajectory
 from .container import ns_to_seconds
 from .transforms import TransformBuffer, pose_matrix
 
 POSE_MSGTYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
-COVER_TOLERANCE = 1e-6  # s
-
-
-@dataclass
-class Trajectory:
-    times: np.ndarray  # (N,) float64 [s]; sorted, of equal times the last kept, when made
-    poses: np.ndarray  # (N, 4, 4) world-from-LiDAR
-    origin: dict  # where it came from, for the sample metadata
-
-    def __post_init__(self):
-        self.times, self.poses = increasing_samples(self.times, self.poses)
-
-    def covers(self, times: np.ndarray) -> np.ndarray:
-        # A sample written at a scan's stamp (a text file, another clock conversion) may differ from it
-        # in the last bits: such a scan is covered, not dropped.
-        return (times >= self.times[0] - COVER_TOLERANCE) & (times <= self.times[-1] + COVER_TOLERANCE)
-
-    def at(self, times: np.ndarray) -> np.ndarray:
-        return interpolate_pose(self.times, self.poses, np.asarray(times, dtype=np.float64))
 
 
 def tf_trajectory(buffer: TransformBuffer, base_frame: str | None, lidar_frame: str) -> Trajectory:
