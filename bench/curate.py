@@ -46,7 +46,7 @@ def run_curate(root: Path, out: Path, kind: str, workers: int, extra: list[str])
     done = json.loads((out / "state" / f"synthetic-00-{kind}.done.json").read_text())
     records = len(list((out / "cache").glob("*/frame-*.npz")))
     views = 0
-    from curate.reader import SampleReader
+    from curate.archive import SampleReader
 
     with SampleReader(out) as reader:
         for key in reader.keys:

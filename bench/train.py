@@ -37,10 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from curate.manifest import sample_row, write_manifest
-from curate.reader import SampleReader
-from curate.sample_format import decode_sample, encode_sample
-from curate.shards import ShardWriter
+from curate.archive import SampleReader, ShardWriter, decode_sample, encode_sample, sample_row, write_manifest
 from rap_model.canonical import PackedBatch, canonicalize, pack_samples
 from rap_model.flow import build_time_sampler, flow_matching_step
 from rap_model.geometry import uniform_rotation

@@ -167,8 +167,7 @@ def run_inspect(argv: list[str]) -> int:
 
     import numpy as np
 
-    from .manifest import read_manifest
-    from .reader import SampleReader
+    from .archive import SampleReader, read_manifest
 
     args = inspect_parser().parse_args(argv)
     samples, shards, run_info = read_manifest(args.out)
@@ -202,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         if argv and argv[0] == "inspect":
             return run_inspect(argv[1:])
         if argv and argv[0] == "merge":
-            from .merge import merge_main
+            from .archive.merge import merge_main
 
             return merge_main(argv[1:])
         return run_curate(argv)

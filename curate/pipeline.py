@@ -205,8 +205,7 @@ def build_sample(task: tuple) -> tuple[str, dict, dict, dict, float]:
     """Views, keypoints and descriptors of one accepted sample, encoded as shard members."""
     from rap_model.features import extract_view_features
 
-    from .manifest import sample_row
-    from .sample_format import encode_sample
+    from .archive import encode_sample, sample_row
     from .views import accumulate_view
 
     key, spec_intervals, overlap, config, store_dir, meta_base, split = task
@@ -425,7 +424,8 @@ class Curator:
         return SequenceStats(**data)
 
     def _curate_kind(self, spec: SourceSpec, source, kind: str, keyframes: np.ndarray, store: KeyframeStore) -> SequenceStats:
-        from .shards import ShardWriter, resume_point, scan_completed
+        from .archive import ShardWriter
+        from .archive.shards import resume_point, scan_completed
 
         config = self.configs[kind]
         prefix = shard_prefix(spec.dataset, spec.sequence, kind)
@@ -566,10 +566,9 @@ def run_curation(specs: list[SourceSpec], configs: dict[str, CurateConfig], opti
 
 def write_outputs(out: Path, configs: dict[str, CurateConfig], stats: list[SequenceStats]) -> None:
     """Manifest over every complete shard in the folder (earlier runs' too) and the report."""
-    from .manifest import read_manifest, write_manifest
-    from .reader import SampleReader
+    from .archive import SampleReader, read_manifest, write_manifest
+    from .archive.shards import scan_completed
     from .report import write_report
-    from .shards import scan_completed
 
     shard_dir = out / "shards"
     prefixes = sorted({p.name[: -len("-000000.tar.json")] for p in shard_dir.glob("*.tar.json")})

@@ -21,8 +21,7 @@ from matplotlib import colormaps
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from .reader import SampleReader
-from .sample_format import ArchiveError, Sample
+from .archive import ArchiveError, Sample, SampleReader
 
 COUNTERS = ("keyframes", "attempts", "accepted")
 PREVIEW_POINTS_PER_VIEW = 20000  # enough to show the structure; more only slows the PNG down

@@ -16,9 +16,8 @@ import pytest
 import webdataset as wds
 from scipy.spatial import cKDTree
 
+from curate.archive import SampleReader, read_manifest
 from curate.cli import main
-from curate.manifest import read_manifest
-from curate.reader import SampleReader
 from curate.sources import open_source
 from curate.synth import LidarModel, write_synthetic
 

@@ -7,12 +7,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from curate.archive import SampleReader, read_manifest
 from curate.cli import main
-from curate.deskew import deskew_frame
 from curate.config import DeskewConfig, RecordingConfig
+from curate.deskew import deskew_frame
 from curate.errors import CurationError
-from curate.manifest import read_manifest
-from curate.reader import SampleReader
 from curate.sources.bags.files import find_recordings
 from curate.sources.bags.index import RecordingIndex, ensure_index
 from curate.sources.bags.source import RecordingSource

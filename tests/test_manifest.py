@@ -12,21 +12,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from curate.manifest import (
+from curate.archive import read_manifest, read_tables, sample_row, write_manifest
+from curate.archive.manifest import (
     CALLER_SCHEMA,
     MANIFEST_FILE,
     RUN_INFO_FILE,
     SAMPLE_SCHEMA,
     SHARDS_FILE,
     merge_manifests,
-    read_manifest,
-    read_tables,
-    sample_row,
-    write_manifest,
 )
-from curate.reader import SampleReader
-from curate.sample_format import ArchiveError, encode_sample, member_stem
-from curate.shards import ShardWriter
+from curate.archive import ArchiveError, SampleReader, ShardWriter, encode_sample
+from curate.archive.sample_format import member_stem
 
 
 def run_info(**changes) -> dict:

@@ -7,10 +7,15 @@ import numpy as np
 import pytest
 import webdataset
 
-from curate.manifest import sample_row, write_manifest
-from curate.reader import SampleReader, UnknownKeyError
-from curate.sample_format import ArchiveError, encode_sample
-from curate.shards import ShardWriter
+from curate.archive import (
+    ArchiveError,
+    SampleReader,
+    ShardWriter,
+    UnknownKeyError,
+    encode_sample,
+    sample_row,
+    write_manifest,
+)
 
 RUN_INFO = {"config": {"scan": {"search": {"eps_overlap": 0.01}}}, "seed": 0, "version": "0.1.0"}
 

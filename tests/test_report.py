@@ -6,11 +6,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from curate.manifest import read_manifest, sample_row, write_manifest
-from curate.reader import SampleReader
+from curate.archive import (
+    ArchiveError,
+    SampleReader,
+    ShardWriter,
+    decode_sample,
+    encode_sample,
+    read_manifest,
+    sample_row,
+    write_manifest,
+)
 from curate.report import format_summary, preview_figure, summarize, write_report
-from curate.sample_format import ArchiveError, decode_sample, encode_sample
-from curate.shards import ShardWriter
 
 EPS_OVERLAP = 0.05
 RUN_INFO = {"config": {"scan": {"search": {"eps_overlap": EPS_OVERLAP}}}, "seed": 0, "version": "0.1.0"}

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import webdataset
 
-from curate.sample_format import MEMBERS, ArchiveError, decode_sample, encode_sample
-from curate.shards import ShardWriter, resume_point, scan_completed, shard_name, span_columns
+from curate.archive import ArchiveError, ShardWriter, decode_sample, encode_sample
+from curate.archive.sample_format import MEMBERS
+from curate.archive.shards import resume_point, scan_completed, shard_name, span_columns
 
 PREFIX = "kitti-00-scan"
 

@@ -20,12 +20,9 @@ import numpy as np
 import pytest
 
 from conftest import REPO, shared_dir
+from curate.archive import SampleReader, ShardWriter, encode_sample, read_manifest, sample_row, write_manifest
+from curate.archive.merge import merge_main
 from curate.errors import CurationError
-from curate.manifest import read_manifest, sample_row, write_manifest
-from curate.merge import merge_main
-from curate.reader import SampleReader
-from curate.sample_format import encode_sample
-from curate.shards import ShardWriter
 from curate.synth import LidarModel, write_synthetic
 
 LOCAL_SLURM = shared_dir() / "tools" / "local-slurm.sh"

@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from curate.manifest import read_manifest, sample_row, write_manifest
-from curate.sample_format import ArchiveError, encode_sample
-from curate.shards import ShardWriter
+from curate.archive import ArchiveError, ShardWriter, encode_sample, read_manifest, sample_row, write_manifest
 from rap_model.canonical import canonicalize
 from rap_model.geometry import invert_transform, uniform_rotation
 from train.data import (

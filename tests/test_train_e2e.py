@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from curate.archive import SampleReader
 from curate.cli import main as curate_main
-from curate.reader import SampleReader
 from rap_model.checkpoint import load_checkpoint
 from rap_model.registration import register, register_keypoints
 from train.cli import export_main, train_main

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from curate.manifest import read_manifest
+from curate.archive import read_manifest
 from rap_model.checkpoint import CheckpointError
 from train import loop as loop_module
 from train.checkpoint import checkpoint_path, latest_valid_state, list_checkpoints, load_state, save_state

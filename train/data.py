@@ -8,7 +8,7 @@
   n samples (whole copies for weights above 1, plus a subset drawn without replacement), seeded by
   (seed, epoch, manifest).
 - `ManifestDataset`: map-style over `LoadRequest`s (epoch, sample, crop_tokens, draw). Each process
-  (DataLoader worker) reads a sample through its own `curate.reader.SampleReader` (one positioned
+  (DataLoader worker) reads a sample through its own `curate.archive.SampleReader` (one positioned
   read; a shard's sha256 is checked the first time the process reads from it), decodes it, crops it
   if asked and canonicalizes it, in train mode with random rotations and scale jitter drawn from
   (seed, epoch, sample, draw): the same whatever the number of workers or ranks.
@@ -31,9 +31,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from curate.manifest import manifest_path, read_tables
-from curate.reader import SampleReader
-from curate.sample_format import ArchiveError, Sample, decode_sample
+from curate.archive import ArchiveError, Sample, SampleReader, decode_sample, manifest_path, read_tables
 from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, pack_samples
 
 from .planner import EpochPlan, crop_view_sizes

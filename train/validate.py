@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from curate.sample_format import ArchiveError, Sample
+from curate.archive import ArchiveError, Sample
 from rap_model.canonical import CanonicalConfig, CanonicalSample, canonicalize, lift_poses, pack_samples
 from rap_model.flow import TimeSampler, flow_matching_step
 from rap_model.metrics import DEFAULT_THRESHOLDS, bbox_longest_axis, registered_cloud, relative_pose_errors, valid_edges

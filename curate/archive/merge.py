@@ -13,7 +13,7 @@ import argparse
 import glob
 from pathlib import Path
 
-from .errors import CurationError
+from ..errors import CurationError
 from .manifest import MANIFEST_FILE, manifest_path, merge_manifests, read_tables
 
 

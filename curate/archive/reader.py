@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import ArchiveError
 from .manifest import LOCATION_SCHEMA, manifest_path, read_run_info, read_tables
-from .sample_format import DENSE_MEMBERS, MEMBERS, ArchiveError, Sample, decode_sample, member_stem
+from .sample_format import DENSE_MEMBERS, MEMBERS, Sample, decode_sample, member_stem
 from .shards import sha256_of
 
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import CurationError
+from .errors import ArchiveError
 
 MEMBERS = (
     "meta.json",
@@ -38,10 +38,6 @@ DENSE_MEMBERS = MEMBERS[5:]
 
 # WebDataset splits a file name into key and member at the first dot, and skips names starting with "__".
 _KEY_PATTERN = re.compile(r"^(?!__)[A-Za-z0-9_-]+$")
-
-
-class ArchiveError(CurationError):
-    """A sample, shard or manifest is malformed, corrupt, truncated or inconsistent."""
 
 
 def member_stem(member: str) -> str:

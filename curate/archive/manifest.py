@@ -23,7 +23,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from .sample_format import MEMBERS, ArchiveError, member_stem
+from .errors import ArchiveError
+from .sample_format import MEMBERS, member_stem
 from .shards import ShardRecord
 
 MANIFEST_FILE = "manifest.parquet"

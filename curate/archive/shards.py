@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .sample_format import MEMBERS, ArchiveError, check_key, member_stem
+from .errors import ArchiveError
+from .sample_format import MEMBERS, check_key, member_stem
 
 SIDECAR_FORMAT = "rap-shard/1"
 INDEX_DIGITS = 6
