@@ -4,7 +4,7 @@
 
 Each keyframe's keys are the sorted unique keys of a window that slides by --step keys per keyframe
 (consecutive keyframes share most voxels, as on a drive). Prints, per submap length, the time of
-curate.overlap.union_keys and of np.unique over the same concatenation (best of --repeat), and the ratio.
+curate.stages.overlap.union_keys and of np.unique over the same concatenation (best of --repeat), and the ratio.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from curate.overlap import union_keys
+from curate.stages.overlap import union_keys
 
 
 def keyframe_keys(count: int, keys: int, step: int, seed: int = 0) -> list[np.ndarray]:

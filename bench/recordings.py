@@ -32,10 +32,10 @@ BASELINE_FRAMES = 10
 
 
 def kiss_icp_deskew_seconds(frame, times: np.ndarray, poses: np.ndarray) -> float:
-    """Seconds kiss-icp's Preprocessor takes for the correction curate.deskew computes."""
+    """Seconds kiss-icp's Preprocessor takes for the correction curate.stages.deskew computes."""
     from kiss_icp.preprocess import Preprocessor
 
-    from curate.deskew import interpolate_pose
+    from curate.stages.deskew import interpolate_pose
 
     t_min, t_max = frame.point_time.min(), frame.point_time.max()
     start, end = interpolate_pose(times, poses, np.array([t_min, t_max]))
@@ -62,14 +62,14 @@ def recording(workdir: Path, container: str, frames: int, beams: int) -> Path:
 
 def measure(folder: Path, container: str) -> dict:
     from curate.config import DeskewConfig, KeyframeConfig, RecordingConfig
-    from curate.deskew import deskew_frame
     from curate.frames import Frame
-    from curate.keyframes import select_keyframes
     from curate.sources.bags import container as containers
     from curate.sources.bags.files import find_recordings
     from curate.sources.bags.index import build_index
     from curate.sources.bags.pointcloud2 import decode_pointcloud2
     from curate.sources.bags.source import RecordingSource
+    from curate.stages.deskew import deskew_frame
+    from curate.stages.keyframes import select_keyframes
 
     layout = "mcap" if container == "mcap" else "rosbag"
     files = next(iter(find_recordings(layout, folder).values()))
@@ -167,7 +167,7 @@ def main() -> None:
         print(f"| {r['container']} | {r['mb']:.0f} | {r['messages'] / r['scan_s']:.0f} | {r['scans'] / r['scan_s']:.0f} | "
               f"{r['index_clouds']} | {r['index_peak_mb']:.1f} | {r['keyframes']} | {r['keyframes'] / r['keyframe_s']:.1f} | "
               + " | ".join(stages) + f" | {per_keyframe / per_scan_index:.1f}x |")
-    print(f"\ndeskew: kiss-icp's Preprocessor takes {rows[0]['deskew_vs_kiss_icp']:.1f}x the time of curate.deskew "
+    print(f"\ndeskew: kiss-icp's Preprocessor takes {rows[0]['deskew_vs_kiss_icp']:.1f}x the time of curate.stages.deskew "
           f"(median over {rows[0]['baseline_frames']} keyframes of {rows[0]['container']}, same points and motion)")
     print(f"mean points per keyframe: {np.mean([r['points'] for r in rows]):.0f}; target keyframe decode + deskew "
           f">= 50 scans/s; a non-keyframe costs only its share of the index pass (no deserialization)")

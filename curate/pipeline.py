@@ -27,11 +27,11 @@ from tqdm import tqdm
 from . import __version__
 from .config import KINDS, CurateConfig, RecordingConfig
 from .errors import CurationError, FrameError
-from .keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
-from .keyframes import select_keyframes
-from .overlap import union_keys, voxel_keys
-from .search import SampleSpec, SearchResult, ViewGeometry, search_samples
 from .sources import RECORDING_LAYOUTS, open_source
+from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
+from .stages.keyframes import select_keyframes
+from .stages.overlap import union_keys, voxel_keys
+from .stages.search import SampleSpec, SearchResult, ViewGeometry, search_samples
 
 
 @dataclass(frozen=True)
@@ -167,7 +167,7 @@ def prepare_keyframe(task: tuple) -> tuple[int, str | None, dict, float]:
     from rap_model.features import extract_view_features
     from rap_model.features.keypoints import voxel_downsample
 
-    from .deskew import deskew_frame, wants_deskew
+    from .stages.deskew import deskew_frame, wants_deskew
 
     spec, frame_index, config, store_dir, scan_features = task
     seconds: dict = defaultdict(float)
@@ -206,7 +206,7 @@ def build_sample(task: tuple) -> tuple[str, dict, dict, dict, float]:
     from rap_model.features import extract_view_features
 
     from .archive import encode_sample, sample_row
-    from .views import accumulate_view
+    from .stages.views import accumulate_view
 
     key, spec_intervals, overlap, config, store_dir, meta_base, split = task
     seconds: dict = defaultdict(float)

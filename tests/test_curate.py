@@ -169,7 +169,7 @@ def test_resume_after_kill_9_gives_the_uninterrupted_samples(synthetic, tmp_path
 
 def test_deskew_lowers_point_error_tenfold(tmp_path):
     from curate.config import DeskewConfig
-    from curate.deskew import deskew_frame
+    from curate.stages.deskew import deskew_frame
 
     root = tmp_path / "distorted"
     write_synthetic(root, frames=4, seed=1, sequences=("00",), distorted=True, lidar=SMALL_LIDAR)

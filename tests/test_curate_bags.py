@@ -10,12 +10,12 @@ from scipy.spatial.transform import Rotation
 from curate.archive import SampleReader, read_manifest
 from curate.cli import main
 from curate.config import DeskewConfig, RecordingConfig
-from curate.deskew import deskew_frame
 from curate.errors import CurationError
 from curate.sources.bags.files import find_recordings
 from curate.sources.bags.index import RecordingIndex, ensure_index
 from curate.sources.bags.source import RecordingSource
 from curate.sources.poses_io import write_kitti_poses
+from curate.stages.deskew import deskew_frame
 from curate.synth import LidarModel, write_synthetic
 from curate.synth_bags import BagContent, truncate_file, write_synthetic_bag
 

@@ -3,9 +3,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from curate.config import DeskewConfig
-from curate.deskew import deskew_frame, deskew_points, interpolate_pose, range_mask, wants_deskew
 from curate.errors import FrameError
 from curate.frames import Frame
+from curate.stages.deskew import deskew_frame, deskew_points, interpolate_pose, range_mask, wants_deskew
 
 EPOCH = 1.7e9  # absolute timestamps, as recordings have them
 VELOCITY = np.array([8.0, 1.5, 0.2])  # m/s, world frame

@@ -3,7 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from curate.config import KeyframeConfig
-from curate.keyframes import select_keyframes
+from curate.stages.keyframes import select_keyframes
 
 
 def trajectory(n, step=(0.0, 0.0, 0.0), yaw_step_deg=0.0, dt=0.1):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from curate.overlap import is_connected, overlap_matrix, overlap_ratio, union_keys, voxel_keys
+from curate.stages.overlap import is_connected, overlap_matrix, overlap_ratio, union_keys, voxel_keys
 
 
 def cells(*ijk, voxel=1.0):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from curate.config import SearchConfig
-from curate.overlap import is_connected, overlap_matrix, voxel_keys
-from curate.search import SearchResult, ViewGeometry, search_samples, target_count
+from curate.stages.overlap import is_connected, overlap_matrix, voxel_keys
+from curate.stages.search import SearchResult, ViewGeometry, search_samples, target_count
 
 
 def road(n_keyframes, visible=15.0, spacing=1.0):

@@ -3,7 +3,7 @@ import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
-from curate.views import accumulate_view, reference_offset, view_centre, view_pose
+from curate.stages.views import accumulate_view, reference_offset, view_centre, view_pose
 from rap_model.features.keypoints import voxel_downsample
 
 

@@ -2,7 +2,7 @@
 
 Every scan is registered in time order (this is the one pass that deserializes every cloud). With
 per-point time kiss-icp deskews each scan into the sensor frame at its latest point time (see
-curate.deskew), so each estimated pose is stamped with that time; without it, with the header stamp.
+curate.stages.deskew), so each estimated pose is stamped with that time; without it, with the header stamp.
 The trajectory starts at the identity.
 """
 

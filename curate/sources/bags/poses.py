@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...deskew import increasing_samples, interpolate_pose
 from ...errors import CurationError
+from ...stages.deskew import increasing_samples, interpolate_pose
 from ..poses_io import read_poses
 from .container import ns_to_seconds
 from .transforms import TransformBuffer, pose_matrix

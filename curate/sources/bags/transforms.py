@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...deskew import increasing_samples, interpolate_pose
 from ...errors import CurationError
+from ...stages.deskew import increasing_samples, interpolate_pose
 from ..poses_io import quaternion_to_matrix
 from .container import ns_to_seconds
 

@@ -17,9 +17,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .config import DeskewConfig
-from .errors import FrameError
-from .frames import Frame
+from ..config import DeskewConfig
+from ..errors import FrameError
+from ..frames import Frame
 
 
 def wants_deskew(cfg: DeskewConfig, source_deskewed: bool, frame: Frame) -> bool:

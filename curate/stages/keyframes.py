@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import KeyframeConfig
+from ..config import KeyframeConfig
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:

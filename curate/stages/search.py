@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import SearchConfig
+from ..config import SearchConfig
 from .overlap import is_connected, overlap_matrix
 from .views import reference_offset
 
