@@ -64,7 +64,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("/tmp/rap-bench-curate"))
     p.add_argument("--set", dest="assignments", action="append", default=[])
     args = p.parse_args()
-    from curate.synth import write_synthetic
+    from curate.synth.layouts import write_synthetic
 
     extra = [a for s in args.assignments for a in ("--set", s)]
     lengths = sorted({args.frames // 2, args.frames})

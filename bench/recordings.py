@@ -47,8 +47,8 @@ def kiss_icp_deskew_seconds(frame, times: np.ndarray, poses: np.ndarray) -> floa
 
 
 def recording(workdir: Path, container: str, frames: int, beams: int) -> Path:
-    from curate.synth import LidarModel
-    from curate.synth_bags import write_synthetic_bag
+    from curate.synth.bags import write_synthetic_bag
+    from curate.synth.lidar import LidarModel
 
     folder = workdir / f"{container}-{frames}x{beams}"
     name = "00.bag" if container == "rosbag1" else "00.mcap" if container == "mcap" else "00"

@@ -4,7 +4,7 @@
            [--workers N] [--seed S] [--config FILE] [--set KEY=VALUE ...] [--on-error fail|skip]
     curate synth --out DIR [--frames N] [--seed S] [--sequences 00 01] [--distorted]
     curate synth --container rosbag1|ros2-sqlite3|ros2-mcap|mcap --out PATH [--layout NAME] [--stamp-at end|start]
-                 [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth_bags.py)
+                 [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth/bags.py)
     curate inspect OUT [--key KEY]
     curate merge OUT TASK_DIR... (one manifest over the folders of SLURM array tasks; see slurm/README.md)
 """
@@ -58,7 +58,7 @@ def curate_parser() -> argparse.ArgumentParser:
 
 
 def synth_parser() -> argparse.ArgumentParser:
-    from .synth_bags import CONTAINERS, STAMP_AT
+    from .synth.bags import CONTAINERS, STAMP_AT
 
     p = argparse.ArgumentParser(prog="curate synth", description="Write the synthetic LiDAR recording (KITTI or folder "
                                 "layout; with --container a ROS bag or MCAP).")
@@ -137,8 +137,8 @@ def run_curate(argv: list[str]) -> int:
 
 
 def run_synth(argv: list[str]) -> int:
-    from .synth import write_synthetic
-    from .synth_bags import BagContent, write_synthetic_bag
+    from .synth.bags import BagContent, write_synthetic_bag
+    from .synth.layouts import write_synthetic
 
     args = synth_parser().parse_args(argv)
     given = {key: value for key, value in [("layout", args.layout), ("stamp_at", args.stamp_at),

@@ -39,7 +39,8 @@ def curated_synthetic(tmp_path_factory) -> Path:
     2-8 views, FPFH 33-d features.
     """
     from curate.cli import main as curate_main
-    from curate.synth import LidarModel, write_synthetic
+    from curate.synth.layouts import write_synthetic
+    from curate.synth.lidar import LidarModel
 
     root = tmp_path_factory.mktemp("curated_synthetic")
     write_synthetic(root / "recording", frames=14, seed=3, sequences=("00", "01"), lidar=LidarModel(beams=32, columns=900))

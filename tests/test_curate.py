@@ -19,7 +19,8 @@ from scipy.spatial import cKDTree
 from curate.archive import SampleReader, read_manifest
 from curate.cli import main
 from curate.sources import open_source
-from curate.synth import LidarModel, write_synthetic
+from curate.synth.layouts import write_synthetic
+from curate.synth.lidar import LidarModel
 
 # Small, fast settings: coarser voxels keep FPFH cheap; the logic under test is the same.
 FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress"]

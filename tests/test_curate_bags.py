@@ -16,8 +16,9 @@ from curate.sources.bags.index import RecordingIndex, ensure_index
 from curate.sources.bags.source import RecordingSource
 from curate.sources.poses_io import write_kitti_poses
 from curate.stages.deskew import deskew_frame
-from curate.synth import LidarModel, write_synthetic
-from curate.synth_bags import BagContent, truncate_file, write_synthetic_bag
+from curate.synth.bags import BagContent, truncate_file, write_synthetic_bag
+from curate.synth.layouts import write_synthetic
+from curate.synth.lidar import LidarModel
 
 LIDAR = LidarModel(beams=32, columns=600)
 FRAMES = 10

@@ -23,7 +23,8 @@ from conftest import REPO, shared_dir
 from curate.archive import SampleReader, ShardWriter, encode_sample, read_manifest, sample_row, write_manifest
 from curate.archive.merge import merge_main
 from curate.errors import CurationError
-from curate.synth import LidarModel, write_synthetic
+from curate.synth.layouts import write_synthetic
+from curate.synth.lidar import LidarModel
 
 LOCAL_SLURM = shared_dir() / "tools" / "local-slurm.sh"
 SLURM_DIR = Path(os.environ.get("SLURM_LOCAL_DIR", "/tmp/slurm-local"))

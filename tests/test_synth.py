@@ -10,7 +10,8 @@ import pytest
 
 from curate.errors import CurationError
 from curate.sources import KittiSource, list_sequences, open_source
-from curate.synth import CALIB_TR, LidarModel, synthetic_sequence, write_synthetic
+from curate.synth.layouts import CALIB_TR, write_synthetic
+from curate.synth.lidar import LidarModel, synthetic_sequence
 
 SMALL = LidarModel(beams=16, columns=360)
 

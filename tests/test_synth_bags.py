@@ -12,8 +12,9 @@ from curate.errors import CurationError
 from curate.sources.bags.pointcloud2 import LAYOUTS, decode_pointcloud2
 from curate.sources.cloud_io import read_cloud, read_kitti_bin
 from curate.sources.poses_io import quaternion_to_matrix
-from curate.synth import LidarModel, synthetic_sequence, write_synthetic
-from curate.synth_bags import CONTAINERS, EPOCH_NS, EXTRINSIC, BagContent, truncate_file, write_synthetic_bag
+from curate.synth.bags import CONTAINERS, EPOCH_NS, EXTRINSIC, BagContent, truncate_file, write_synthetic_bag
+from curate.synth.layouts import write_synthetic
+from curate.synth.lidar import LidarModel, synthetic_sequence
 
 SMALL = LidarModel(beams=16, columns=360)
 FRAMES = 4
@@ -292,9 +293,9 @@ def test_cli_writes_a_container_and_rejects_bag_flags_without_one(tmp_path, caps
 
 @pytest.mark.parametrize("container", ["rosbag1", "ros2-mcap"])
 def test_interrupted_write_leaves_nothing_behind(tmp_path, monkeypatch, container):
-    import curate.synth_bags as synth_bags
+    import curate.synth.bags as bags
 
-    render = synth_bags.render_scan
+    render = bags.render_scan
     calls = []
 
     def failing(*args, **kwargs):
@@ -303,7 +304,7 @@ def test_interrupted_write_leaves_nothing_behind(tmp_path, monkeypatch, containe
             raise KeyboardInterrupt
         return render(*args, **kwargs)
 
-    monkeypatch.setattr(synth_bags, "render_scan", failing)
+    monkeypatch.setattr(bags, "render_scan", failing)
     out = tmp_path / ("rec.bag" if container == "rosbag1" else "rec")
     with pytest.raises(KeyboardInterrupt):
         write_synthetic_bag(out, container, frames=5, lidar=SMALL)

@@ -1,6 +1,6 @@
 """The synthetic recording as a robot would log it: ROS1 bag, ROS2 bag (sqlite3 or mcap storage), bare MCAP.
 
-One synthetic sequence (curate.synth: the same scene, trajectory and per-frame noise as write_synthetic
+One synthetic sequence (curate.synth.lidar: the same scene, trajectory and per-frame noise as write_synthetic
 with the same seed) becomes one recording with these topics:
 - content.cloud_topic, sensor_msgs/PointCloud2 in content.lidar_frame, one per sweep, in the chosen
   pointcloud2 layout (per-point time in the layout's field and unit). Frame k's points are exactly the
@@ -20,7 +20,7 @@ with the same seed) becomes one recording with these topics:
   angular velocity, gravity as acceleration) and /status (std_msgs/String once per sweep), which a
   reader of clouds and poses must skip.
 
-Times: synthetic time t (curate.synth: frame k at t_k = (k + 1) / rate_hz, the END of its sweep
+Times: synthetic time t (curate.synth.lidar: frame k at t_k = (k + 1) / rate_hz, the END of its sweep
 [t_k - T, t_k]) is logged as EPOCH_NS + t in ns. The cloud's header stamp is t_k (stamp_at "end") or
 t_k - T ("start"); per-point times are the columns' firing times (t_k for every point without
 distortion), written by encode_pointcloud2 in the layout's unit relative to the stamp (or absolute).
@@ -33,7 +33,7 @@ uncompressed 1 MiB chunks; split_every=N writes NAME_0.bag, NAME_1.bag, ... of N
 starting at its first scan, /tf_static only in the first part, as `rosbag record --split` does),
 "ros2-sqlite3" / "ros2-mcap" (rosbags' rosbag2 Writer, version 9 metadata, humble typestore, CDR),
 "mcap" (a bare file from mcap's Writer: profile ros2, ros2msg schemas, cdr messages, zstd chunks of
-MCAP_CHUNK_BYTES so that a truncated file keeps an intact prefix of chunks).
+bag_writers.MCAP_CHUNK_BYTES so that a truncated file keeps an intact prefix of chunks).
 
 Truth (next to the recording, OUT + TRUTH_SUFFIX, an .npz written frame by frame): `truth_NNNNNN` =
 frame k's points, same rows as the message's finite points, undistorted into the LiDAR frame at the
@@ -50,10 +50,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CurationError
-from .sources.bags.container import ns_to_seconds
-from .sources.poses_io import matrix_to_quaternion
-from .synth import LidarModel, frame_times, render_scan, sequence_rng, synthetic_sequence
+from ..errors import CurationError
+from ..sources.bags.container import ns_to_seconds
+from .bag_writers import McapSink, Messages, Rosbag1Sink, Rosbag2Sink
+from .lidar import LidarModel, frame_times, render_scan, sequence_rng, synthetic_sequence
 
 CONTAINERS = ("rosbag1", "ros2-sqlite3", "ros2-mcap", "mcap")
 STAMP_AT = ("end", "start")
@@ -65,10 +65,6 @@ TF_LATENCY_NS = 1_000_000  # of the pose, odometry and IMU messages
 STATUS_LATENCY_NS = 9_000_000  # of /status: after the cloud's, as two topics rarely share a log time
 TF_MARGIN = 0.1  # s of /tf before the first sweep and after the last
 TF_PHASE = 0.37  # of a tf period: the tf samples are offset from the scan stamps
-GRAVITY = 9.80665
-MCAP_CHUNK_BYTES = 256 * 1024  # small chunks: a truncated bare MCAP keeps an intact prefix of them
-
-ROS1_TFMESSAGE = "geometry_msgs/TransformStamped[] transforms\n"  # tf2_msgs/TFMessage, absent from rosbags' noetic store
 
 
 def _extrinsic() -> np.ndarray:
@@ -124,162 +120,6 @@ def truncate_file(path: str | Path, fraction: float) -> None:
         f.truncate(int(path.stat().st_size * fraction))
 
 
-# ---------------------------------------------------------------------------------------------- messages
-
-
-class _Messages:
-    """rosbags message objects of one ROS version, and their serialization for the container."""
-
-    def __init__(self, ros1: bool):
-        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-        self.ros1 = ros1
-        self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-        if ros1:
-            self.store.register(get_types_from_msg(ROS1_TFMESSAGE, "tf2_msgs/msg/TFMessage"))
-        self.types = self.store.types
-
-    def serialize(self, message) -> bytes:
-        serialize = self.store.serialize_ros1 if self.ros1 else self.store.serialize_cdr
-        return bytes(serialize(message, message.__msgtype__))
-
-    def header(self, stamp_ns: int, frame_id: str, seq: int):
-        stamp = self.types["builtin_interfaces/msg/Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
-        if self.ros1:
-            return self.types["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id=frame_id)
-        return self.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
-
-    def vector(self, v: np.ndarray):
-        return self.types["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
-
-    def quaternion(self, rotation: np.ndarray):
-        x, y, z, w = matrix_to_quaternion(rotation)
-        return self.types["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y), z=float(z), w=float(w))
-
-    def pose(self, pose: np.ndarray):
-        t = pose[:3, 3]
-        position = self.types["geometry_msgs/msg/Point"](x=float(t[0]), y=float(t[1]), z=float(t[2]))
-        return self.types["geometry_msgs/msg/Pose"](position=position, orientation=self.quaternion(pose[:3, :3]))
-
-    def tf(self, stamp_ns: int, parent: str, child: str, pose: np.ndarray, seq: int):
-        transform = self.types["geometry_msgs/msg/Transform"](translation=self.vector(pose[:3, 3]),
-                                                              rotation=self.quaternion(pose[:3, :3]))
-        stamped = self.types["geometry_msgs/msg/TransformStamped"](header=self.header(stamp_ns, parent, seq),
-                                                                   child_frame_id=child, transform=transform)
-        return self.types["tf2_msgs/msg/TFMessage"](transforms=[stamped])
-
-    def odometry(self, stamp_ns: int, parent: str, child: str, pose: np.ndarray, linear: np.ndarray,
-                 angular: np.ndarray, seq: int):
-        twist = self.types["geometry_msgs/msg/Twist"](linear=self.vector(linear), angular=self.vector(angular))
-        return self.types["nav_msgs/msg/Odometry"](
-            header=self.header(stamp_ns, parent, seq), child_frame_id=child,
-            pose=self.types["geometry_msgs/msg/PoseWithCovariance"](pose=self.pose(pose), covariance=np.zeros(36)),
-            twist=self.types["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)),
-        )
-
-    def pose_stamped(self, stamp_ns: int, frame: str, pose: np.ndarray, seq: int):
-        return self.types["geometry_msgs/msg/PoseStamped"](header=self.header(stamp_ns, frame, seq), pose=self.pose(pose))
-
-    def imu(self, stamp_ns: int, frame: str, pose: np.ndarray, angular: np.ndarray, seq: int):
-        return self.types["sensor_msgs/msg/Imu"](
-            header=self.header(stamp_ns, frame, seq), orientation=self.quaternion(pose[:3, :3]),
-            orientation_covariance=np.zeros(9), angular_velocity=self.vector(angular),
-            angular_velocity_covariance=np.zeros(9),
-            linear_acceleration=self.vector(pose[:3, :3].T @ [0.0, 0.0, GRAVITY]),
-            linear_acceleration_covariance=np.zeros(9),
-        )
-
-    def string(self, text: str):
-        return self.types["std_msgs/msg/String"](data=text)
-
-    def cloud(self, stamp_ns: int, frame: str, encoded, seq: int):
-        fields = [self.types["sensor_msgs/msg/PointField"](name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
-                  for f in encoded.fields]
-        return self.types["sensor_msgs/msg/PointCloud2"](
-            header=self.header(stamp_ns, frame, seq), height=encoded.height, width=encoded.width, fields=fields,
-            is_bigendian=encoded.is_bigendian, point_step=encoded.point_step, row_step=encoded.row_step,
-            data=np.ascontiguousarray(encoded.data, dtype=np.uint8).reshape(-1), is_dense=encoded.is_dense,
-        )
-
-
-# ------------------------------------------------------------------------------------------------- sinks
-
-
-class _Rosbag1Sink:
-    """ROS1 bag file(s); `split()` starts the next part, like `rosbag record --split`."""
-
-    def __init__(self, paths: list[Path], messages: _Messages, topics: dict[str, str]):
-        self.paths, self.messages, self.topics = paths, messages, topics
-        self.part = -1
-        self.writer = None
-        self.split()
-
-    def split(self) -> None:
-        from rosbags.rosbag1 import Writer
-
-        self.close()
-        self.part += 1
-        self.writer = Writer(self.paths[self.part])
-        self.writer.open()
-        self.connections = {}  # added as their first message comes, like the recorder does
-
-    def write(self, topic: str, log_ns: int, data: bytes) -> None:
-        if topic not in self.connections:
-            self.connections[topic] = self.writer.add_connection(
-                topic, self.topics[topic], typestore=self.messages.store, latching=1 if topic == "/tf_static" else None)
-        self.writer.write(self.connections[topic], log_ns, data)
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-
-
-class _Rosbag2Sink:
-    def __init__(self, path: Path, storage: str, messages: _Messages, topics: dict[str, str]):
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
-        self.writer = Writer(path, version=Writer.VERSION_LATEST, storage_plugin=plugin)
-        self.writer.open()
-        self.connections = {topic: self.writer.add_connection(topic, msgtype, typestore=messages.store)
-                            for topic, msgtype in topics.items()}
-
-    def write(self, topic: str, log_ns: int, data: bytes) -> None:
-        self.writer.write(self.connections[topic], log_ns, data)
-
-    def close(self) -> None:
-        self.writer.close()
-
-
-class _McapSink:
-    """A bare MCAP of the ros2 profile: ros2msg schemas (rosbags' msgdef text), cdr messages, zstd chunks."""
-
-    def __init__(self, path: Path, messages: _Messages, topics: dict[str, str]):
-        from mcap.writer import CompressionType, Writer
-
-        self.file = path.open("xb")
-        self.writer = Writer(self.file, chunk_size=MCAP_CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self.writer.start(profile="ros2", library="curate.synth_bags")
-        schemas = {}
-        self.channels, self.sequence = {}, {}
-        for topic, msgtype in topics.items():
-            if msgtype not in schemas:
-                msgdef, _ = messages.store.generate_msgdef(msgtype, ros_version=2)
-                schemas[msgtype] = self.writer.register_schema(msgtype, "ros2msg", msgdef.encode())
-            self.channels[topic] = self.writer.register_channel(topic, "cdr", schemas[msgtype])
-            self.sequence[topic] = 0
-
-    def write(self, topic: str, log_ns: int, data: bytes) -> None:
-        self.writer.add_message(self.channels[topic], log_time=log_ns, data=data, publish_time=log_ns,
-                                sequence=self.sequence[topic])
-        self.sequence[topic] += 1
-
-    def close(self) -> None:
-        self.writer.finish()
-        self.file.close()
-
-
 # ------------------------------------------------------------------------------------------------ frames
 
 
@@ -296,7 +136,7 @@ def _pixel_order(points: np.ndarray, lidar: LidarModel) -> tuple[np.ndarray, np.
     scale = (lidar.beams - 1) / span if lidar.beams > 1 else 0.0
     beam = np.clip(np.rint((lidar.fov_up_deg - elevation) * scale), 0, lidar.beams - 1).astype(np.int64)
     if (np.diff(column * lidar.beams + beam) <= 0).any():
-        raise RuntimeError("synth_bags: rendered points are not in (column, beam) scan order")
+        raise RuntimeError("synth: rendered points are not in (column, beam) scan order")
     return beam, column
 
 
@@ -348,7 +188,7 @@ def _recording_paths(out: Path, container: str, frames: int, split_every: int | 
 def _check_arguments(container: str, frames: int, distorted: bool, content: BagContent, lidar: LidarModel,
                      split_every: int | None):
     """The cloud layout; CurationError for anything that cannot be written."""
-    from .sources.bags.pointcloud2 import LAYOUTS, POINTFIELD_DTYPES
+    from ..sources.bags.pointcloud2 import LAYOUTS, POINTFIELD_DTYPES
 
     if container not in CONTAINERS:
         raise CurationError(f"synth: unknown container {container!r}; expected one of {', '.join(CONTAINERS)}")
@@ -415,7 +255,7 @@ def write_synthetic_bag(
     frame_times (header stamps, s), lidar_poses ((M, 4, 4) world-from-LiDAR at the stamps), extrinsic
     (base-from-LiDAR), points_per_scan (finite points of each cloud), epoch_ns, sweep_period.
     """
-    from .sources.bags.pointcloud2 import encode_pointcloud2
+    from ..sources.bags.pointcloud2 import encode_pointcloud2
 
     out = Path(out)
     layout = _check_arguments(container, frames, distorted, content, lidar, split_every)
@@ -446,7 +286,7 @@ def write_synthetic_bag(
     base_at_tf = lidar_at_tf @ np.linalg.inv(EXTRINSIC)
     linear, angular = _body_rates(trajectory, tf_times, EXTRINSIC)
 
-    messages = _Messages(ros1=container == "rosbag1")
+    messages = Messages(ros1=container == "rosbag1")
     topics = content.topics()
     points_per_scan = []
 
@@ -483,11 +323,11 @@ def write_synthetic_bag(
             int(tf_ns[i]), content.world_frame, lidar_at_tf[i], i)
 
     if container == "rosbag1":
-        sink = _Rosbag1Sink(paths, messages, topics)
+        sink = Rosbag1Sink(paths, messages, topics)
     elif container == "mcap":
-        sink = _McapSink(out, messages, topics)
+        sink = McapSink(out, messages, topics)
     else:
-        sink = _Rosbag2Sink(out, container.removeprefix("ros2-"), messages, topics)
+        sink = Rosbag2Sink(out, container.removeprefix("ros2-"), messages, topics)
     counts = dict.fromkeys(topics, 0)
     try:
         with zipfile.ZipFile(truth_path, "w") as truth_zip:
