@@ -46,7 +46,7 @@ def run_curate(root: Path, out: Path, kind: str, workers: int, extra: list[str])
     done = json.loads((out / "state" / f"synthetic-00-{kind}.done.json").read_text())
     records = len(list((out / "cache").glob("*/frame-*.npz")))
     views = 0
-    from curate.reader import SampleReader
+    from curate.archive import SampleReader
 
     with SampleReader(out) as reader:
         for key in reader.keys:
@@ -64,7 +64,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("/tmp/rap-bench-curate"))
     p.add_argument("--set", dest="assignments", action="append", default=[])
     args = p.parse_args()
-    from curate.synth import write_synthetic
+    from curate.synth.layouts import write_synthetic
 
     extra = [a for s in args.assignments for a in ("--set", s)]
     lengths = sorted({args.frames // 2, args.frames})

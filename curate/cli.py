@@ -7,7 +7,7 @@
     curate --dataset rosbag|mcap --root RECORDING --out PATH [--topic T] [--pose-source auto|tf|topic|file|kiss-icp]
     curate synth --out DIR [--frames N] [--seed S] [--sequences 00 01] [--distorted]
     curate synth --container rosbag1|ros2-sqlite3|ros2-mcap|mcap --out PATH [--layout NAME] [--stamp-at end|start]
-                 [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth_bags.py)
+                 [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth/bags.py)
     curate inspect OUT [--key KEY]
     curate merge OUT TASK_DIR... (one manifest over the folders of SLURM array tasks; see slurm/README.md)
 """
@@ -77,7 +77,7 @@ def curate_parser() -> argparse.ArgumentParser:
 
 
 def synth_parser() -> argparse.ArgumentParser:
-    from .synth_bags import CONTAINERS, STAMP_AT
+    from .synth.bags import CONTAINERS, STAMP_AT
 
     p = argparse.ArgumentParser(prog="curate synth", description="Write the synthetic LiDAR recording (KITTI or folder "
                                 "layout; with --container a ROS bag or MCAP).")
@@ -162,8 +162,8 @@ def run_curate(argv: list[str]) -> int:
 
 
 def run_synth(argv: list[str]) -> int:
-    from .synth import write_synthetic
-    from .synth_bags import BagContent, write_synthetic_bag
+    from .synth.bags import BagContent, write_synthetic_bag
+    from .synth.layouts import write_synthetic
 
     args = synth_parser().parse_args(argv)
     given = {key: value for key, value in [("layout", args.layout), ("stamp_at", args.stamp_at),
@@ -192,8 +192,7 @@ def run_inspect(argv: list[str]) -> int:
 
     import numpy as np
 
-    from .manifest import read_manifest
-    from .reader import SampleReader
+    from .archive import SampleReader, read_manifest
 
     args = inspect_parser().parse_args(argv)
     samples, shards, run_info = read_manifest(args.out)
@@ -227,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         if argv and argv[0] == "inspect":
             return run_inspect(argv[1:])
         if argv and argv[0] == "merge":
-            from .merge import merge_main
+            from .archive.merge import merge_main
 
             return merge_main(argv[1:])
         return run_curate(argv)

@@ -27,11 +27,11 @@ from tqdm import tqdm
 from . import __version__
 from .config import KINDS, CurateConfig, RecordingConfig
 from .errors import CurationError, FrameError
-from .keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
-from .keyframes import select_keyframes
-from .overlap import union_keys, voxel_keys
-from .search import SampleSpec, SearchResult, ViewGeometry, search_samples
 from .sources import RECORDING_LAYOUTS, open_source
+from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
+from .stages.keyframes import select_keyframes
+from .stages.overlap import union_keys, voxel_keys
+from .stages.search import SampleSpec, SearchResult, ViewGeometry, search_samples
 
 
 @dataclass(frozen=True)
@@ -169,7 +169,7 @@ def prepare_keyframe(task: tuple) -> tuple[int, str | None, dict, float]:
     from rap_model.features import extract_view_features
     from rap_model.features.keypoints import voxel_downsample
 
-    from .deskew import deskew_frame, wants_deskew
+    from .stages.deskew import deskew_frame, wants_deskew
 
     spec, frame_index, config, store_dir, scan_features = task
     seconds: dict = defaultdict(float)
@@ -207,9 +207,8 @@ def build_sample(task: tuple) -> tuple[str, dict, dict, dict, float]:
     """Views, keypoints and descriptors of one accepted sample, encoded as shard members."""
     from rap_model.features import extract_view_features
 
-    from .manifest import sample_row
-    from .sample_format import encode_sample
-    from .views import accumulate_view
+    from .archive import encode_sample, sample_row
+    from .stages.views import accumulate_view
 
     key, spec_intervals, overlap, config, store_dir, meta_base, split = task
     seconds: dict = defaultdict(float)
@@ -427,7 +426,8 @@ class Curator:
         return SequenceStats(**data)
 
     def _curate_kind(self, spec: SourceSpec, source, kind: str, keyframes: np.ndarray, store: KeyframeStore) -> SequenceStats:
-        from .shards import ShardWriter, resume_point, scan_completed
+        from .archive import ShardWriter
+        from .archive.shards import resume_point, scan_completed
 
         config = self.configs[kind]
         prefix = shard_prefix(spec.dataset, spec.sequence, kind)
@@ -568,10 +568,9 @@ def run_curation(specs: list[SourceSpec], configs: dict[str, CurateConfig], opti
 
 def write_outputs(out: Path, configs: dict[str, CurateConfig], stats: list[SequenceStats]) -> None:
     """Manifest over every complete shard in the folder (earlier runs' too) and the report."""
-    from .manifest import read_manifest, write_manifest
-    from .reader import SampleReader
+    from .archive import SampleReader, read_manifest, write_manifest
+    from .archive.shards import scan_completed
     from .report import write_report
-    from .shards import scan_completed
 
     shard_dir = out / "shards"
     prefixes = sorted({p.name[: -len("-000000.tar.json")] for p in shard_dir.glob("*.tar.json")})

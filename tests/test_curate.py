@@ -16,11 +16,11 @@ import pytest
 import webdataset as wds
 from scipy.spatial import cKDTree
 
+from curate.archive import SampleReader, read_manifest
 from curate.cli import main
-from curate.manifest import read_manifest
-from curate.reader import SampleReader
 from curate.sources import open_source
-from curate.synth import LidarModel, write_synthetic
+from curate.synth.layouts import write_synthetic
+from curate.synth.lidar import LidarModel
 
 # Small, fast settings: coarser voxels keep FPFH cheap; the logic under test is the same.
 FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress"]
@@ -170,7 +170,7 @@ def test_resume_after_kill_9_gives_the_uninterrupted_samples(synthetic, tmp_path
 
 def test_deskew_lowers_point_error_tenfold(tmp_path):
     from curate.config import DeskewConfig
-    from curate.deskew import deskew_frame
+    from curate.stages.deskew import deskew_frame
 
     root = tmp_path / "distorted"
     write_synthetic(root, frames=4, seed=1, sequences=("00",), distorted=True, lidar=SMALL_LIDAR)

@@ -7,18 +7,18 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from curate.archive import SampleReader, read_manifest
 from curate.cli import main
-from curate.deskew import deskew_frame
 from curate.config import DeskewConfig, RecordingConfig
 from curate.errors import CurationError
-from curate.manifest import read_manifest
-from curate.reader import SampleReader
 from curate.sources.bags.files import find_recordings
 from curate.sources.bags.index import RecordingIndex, ensure_index
 from curate.sources.bags.source import RecordingSource
 from curate.sources.poses_io import write_kitti_poses
-from curate.synth import LidarModel, write_synthetic
-from curate.synth_bags import BagContent, truncate_file, write_synthetic_bag
+from curate.stages.deskew import deskew_frame
+from curate.synth.bags import BagContent, truncate_file, write_synthetic_bag
+from curate.synth.layouts import write_synthetic
+from curate.synth.lidar import LidarModel
 
 LIDAR = LidarModel(beams=32, columns=600)
 FRAMES = 10

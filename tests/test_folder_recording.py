@@ -164,7 +164,7 @@ def kitti_as_pcd_folder(kitti_dataset, tmp_path_factory):
 
 
 def test_curate_a_folder_of_pcd_scans(kitti_as_pcd_folder, tmp_path):
-    from curate.reader import SampleReader
+    from curate.archive import SampleReader
 
     scans, poses_file, truth = kitti_as_pcd_folder
     out = tmp_path / "out"
@@ -181,7 +181,7 @@ def test_curate_a_folder_of_pcd_scans(kitti_as_pcd_folder, tmp_path):
 
 
 def test_curate_folder_name_and_bad_input(kitti_as_pcd_folder, tmp_path, capsys):
-    from curate.manifest import read_manifest
+    from curate.archive import read_manifest
 
     scans, poses_file, truth = kitti_as_pcd_folder
     out = tmp_path / "named"

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...deskew import increasing_samples, interpolate_pose
 from ...errors import CurationError
 from ..poses_io import quaternion_to_matrix
+from ..trajectory import increasing_samples, interpolate_pose
 from .container import ns_to_seconds
 
 

@@ -17,9 +17,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .config import DeskewConfig
-from .errors import FrameError
-from .frames import Frame
+from ..config import DeskewConfig
+from ..errors import FrameError
+from ..frames import Frame
+from ..sources.trajectory import interpolate_pose
 
 
 def wants_deskew(cfg: DeskewConfig, source_deskewed: bool, frame: Frame) -> bool:
@@ -30,49 +31,6 @@ def wants_deskew(cfg: DeskewConfig, source_deskewed: bool, frame: Frame) -> bool
     if cfg.mode == "on":
         return True
     return not source_deskewed and frame.point_time is not None
-
-
-def increasing_samples(times: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pose samples sorted by time, of equal times the last: what interpolate_pose needs."""
-    times, poses = np.asarray(times, dtype=np.float64), np.asarray(poses, dtype=np.float64)
-    order = np.argsort(times, kind="stable")
-    times, poses = times[order], poses[order]
-    last = np.append(times[1:] != times[:-1], True)
-    return times[last], poses[last]
-
-
-def interpolate_pose(times: np.ndarray, poses: np.ndarray, t) -> np.ndarray:
-    """World-from-sensor pose(s) at time(s) t: SLERP of the rotation and linear translation between
-    the neighbouring known poses, continued from the first/last segment outside the known times.
-
-    times: (M,) strictly increasing; poses: (M, 4, 4). Returns (4, 4) for a scalar t, else (T, 4, 4).
-    """
-    times = np.asarray(times, dtype=np.float64)
-    poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or times.shape != (len(poses),) or len(poses) == 0:
-        raise ValueError(f"interpolate_pose: need times (M,) and poses (M, 4, 4), got {times.shape} and {poses.shape}")
-    if np.any(np.diff(times) <= 0):
-        raise ValueError("interpolate_pose: times must be strictly increasing")
-    query = np.atleast_1d(np.asarray(t, dtype=np.float64))
-    out = np.tile(np.eye(4), (len(query), 1, 1))
-    if len(poses) == 1:
-        # One known pose: no motion can be inferred, the sensor is taken as still.
-        out[:, :3, :] = poses[0, :3, :]
-        return out[0] if np.ndim(t) == 0 else out
-
-    segment = np.clip(np.searchsorted(times, query, side="right") - 1, 0, len(times) - 2)
-    t0, t1 = times[segment], times[segment + 1]
-    alpha = (query - t0) / (t1 - t0)  # outside [0, 1] where extrapolating
-
-    start = Rotation.from_matrix(poses[segment, :3, :3])
-    end = Rotation.from_matrix(poses[segment + 1, :3, :3])
-    step = (start.inv() * end).as_rotvec()
-    rotation = start * Rotation.from_rotvec(alpha[:, None] * step)
-    translation = poses[segment, :3, 3] + alpha[:, None] * (poses[segment + 1, :3, 3] - poses[segment, :3, 3])
-
-    out[:, :3, :3] = rotation.as_matrix()
-    out[:, :3, 3] = translation
-    return out[0] if np.ndim(t) == 0 else out
 
 
 def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import KeyframeConfig
-from .errors import CurationError
+from ..config import KeyframeConfig
+from ..errors import CurationError
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
