@@ -39,7 +39,7 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None,
                    help="dataset name recorded in the samples and their keys (default: the --dataset preset's)")
     p.add_argument("--source", default=None,
-                   help="recording layout when it differs from the dataset preset's: kitti | folder | rosbag | mcap")
+                   help="recording reader when it differs from the dataset preset's: kitti | folder | rosbag | mcap")
     p.add_argument("--root", required=True, type=Path,
                    help="recording root (KITTI: the dataset/ folder; folder: one folder of scans or a folder of them)")
     p.add_argument("--out", required=True, type=Path, help="output folder (shards, manifest, report)")
@@ -57,16 +57,7 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--times", default=None,
                    help="frame times, one per scan and line (folder sources; optional: also taken from times.txt or "
                         "from scans named by their timestamps)")
-    bags = p.add_argument_group("robot recordings (--source rosbag | mcap)")
-    bags.add_argument("--topic", default=None, help="PointCloud2 topic (default: the recording's only one)")
-    bags.add_argument("--pose-source", default=None, choices=["auto", "tf", "topic", "file", "kiss-icp"],
-                      help="auto (default): --poses FILE, else --pose-topic, else /tf; kiss-icp: LiDAR odometry")
-    bags.add_argument("--base-frame", default=None, help="tf: the fixed frame (default: the root of the LiDAR's tf tree)")
-    bags.add_argument("--lidar-frame", default=None, help="the LiDAR's tf frame (default: the clouds' header.frame_id)")
-    bags.add_argument("--pose-topic", default=None, help="nav_msgs/Odometry or geometry_msgs/PoseStamped topic")
-    bags.add_argument("--pose-frame", default=None, help="the frame the pose topic's poses are of (default: Odometry's child frame, else the LiDAR's)")
-    bags.add_argument("--point-time-unit", default=None, choices=["auto", "s", "ms", "us", "ns"],
-                      help="unit of the per-point time field (default: detected)")
+    add_source_options(p)
     p.add_argument("--descriptor", default=None, help="local descriptor: fpfh (default) | minispinnet")
     p.add_argument("--descriptor-weights", default=None, help="weights file of a learned descriptor")
     p.add_argument("--on-error", choices=["fail", "skip"], default="fail",
@@ -74,6 +65,31 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-cache", action="store_true", help="keep the per-keyframe cache after a sequence is done")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def _source_options() -> list:
+    """Every registered source type's options, once each (types may share theirs, as rosbag and mcap do)."""
+    from .sources import SOURCE_TYPES
+
+    return list({option.flag: option for t in SOURCE_TYPES.values() for option in t.options}.values())
+
+
+def _dest(option) -> str:
+    return "recording_" + option.key
+
+
+def add_source_options(p: argparse.ArgumentParser) -> None:
+    from .sources import SOURCE_TYPES
+
+    groups: dict[tuple, list[str]] = {}
+    for source in SOURCE_TYPES.values():
+        if source.options:
+            groups.setdefault(source.options, []).append(source.name)
+    for options, names in groups.items():
+        group = p.add_argument_group(f"--source {' | '.join(names)}")
+        for option in options:
+            group.add_argument(option.flag, dest=_dest(option), default=None, choices=option.choices, help=option.help,
+                               metavar=None if option.choices else option.key.upper())
 
 
 def synth_parser() -> argparse.ArgumentParser:
@@ -121,9 +137,7 @@ def _configs(args) -> dict:
             flags.setdefault("descriptor", {})["name"] = args.descriptor
         if args.descriptor_weights is not None:
             flags.setdefault("descriptor", {})["weights"] = args.descriptor_weights
-        recording = {"source": args.source, "topic": args.topic, "poses": args.pose_source, "base_frame": args.base_frame,
-                     "lidar_frame": args.lidar_frame, "pose_topic": args.pose_topic, "pose_frame": args.pose_frame,
-                     "point_time_unit": args.point_time_unit}
+        recording = {"source": args.source} | {option.key: getattr(args, _dest(option)) for option in _source_options()}
         recording = {k: v for k, v in recording.items() if v is not None}
         if recording:
             flags["recording"] = recording
@@ -134,16 +148,16 @@ def _configs(args) -> dict:
 
 
 def run_curate(argv: list[str]) -> int:
-    from .pipeline import RunOptions, SourceSpec, report_stats, run_curation
+    from .pipeline import CurationPipeline, RunOptions, report_stats
     from .report import format_summary
-    from .sources import layout_of, list_sequences
+    from .sources import SourceSpec, list_sequences, source_type_of
 
     args = curate_parser().parse_args(argv)
     if args.name is not None and not DATASET_NAME.fullmatch(args.name):
         raise CurationError(f"--name {args.name!r}: use letters, digits, '-' and '_' (it names shards and keys)")
     configs = _configs(args)
-    layout = layout_of(args.dataset, next(iter(configs.values())).recording.source)
-    available = list_sequences(layout, args.root)
+    source_type = source_type_of(args.dataset, next(iter(configs.values())).recording.source)
+    available = list_sequences(source_type, args.root)
     sequences = args.sequences or available
     unknown = [s for s in sequences if s not in available]
     if unknown:
@@ -151,11 +165,11 @@ def run_curate(argv: list[str]) -> int:
     if args.poses is not None and len(sequences) != 1:
         raise CurationError("--poses gives the poses of one sequence: name it with --sequences")
     point_time = any(c.deskew.mode != "off" for c in configs.values())
-    specs = [SourceSpec(args.name or args.dataset, layout, str(args.root), s, args.poses, args.times,
+    specs = [SourceSpec(args.name or args.dataset, source_type, str(args.root), s, args.poses, args.times,
                         point_time=point_time) for s in sequences]
     options = RunOptions(out=args.out, workers=max(1, args.workers), threads_per_worker=max(1, args.threads_per_worker),
                          on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress)
-    stats = run_curation(specs, configs, options)
+    stats = CurationPipeline(configs, options).run(specs)
     print(format_summary(report_stats(stats)))
     print(f"wrote {args.out}/manifest.parquet, shards in {args.out}/shards, report in {args.out}/report")
     return 0

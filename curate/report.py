@@ -21,6 +21,8 @@ from matplotlib import colormaps
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
+from rap_model.atomic_io import atomic_write, write_atomic
+
 from .archive import ArchiveError, Sample, SampleReader
 
 COUNTERS = ("keyframes", "attempts", "accepted")
@@ -171,7 +173,8 @@ def _views_figure(samples: pd.DataFrame, path: Path) -> None:
     ax.set_ylabel("samples")
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(f"Views per sample ({len(samples)} samples)")
-    fig.savefig(path, dpi=110)
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=110)
 
 
 def _tokens_figure(samples: pd.DataFrame, path: Path) -> None:
@@ -191,7 +194,8 @@ def _tokens_figure(samples: pd.DataFrame, path: Path) -> None:
         ax.set_ylabel("samples")
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_title(title)
-    fig.savefig(path, dpi=110)
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=110)
 
 
 def _overlap_figure(samples: pd.DataFrame, eps_overlap: float, path: Path) -> None:
@@ -211,7 +215,8 @@ def _overlap_figure(samples: pd.DataFrame, eps_overlap: float, path: Path) -> No
     ax.set_ylabel("samples")
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title("View overlap per sample")
-    fig.savefig(path, dpi=110)
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=110)
 
 
 def _overlap_matrix(sample: Sample) -> np.ndarray:
@@ -284,7 +289,8 @@ def preview_figure(sample: Sample, eps_overlap: float, path: Path) -> None:
     ax_matrix.set_xticks(range(len(views)))
     ax_matrix.set_yticks(range(len(views)))
     ax_matrix.set_title(f"overlap (bold: edge, IoU >= {eps_overlap:g})", fontsize=10)
-    fig.savefig(path, dpi=100)
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=100)
 
 
 def _preview_keys(samples: pd.DataFrame, n_previews: int) -> list[str]:
@@ -325,6 +331,6 @@ def write_report(
         "archive": archive_summary(samples),
         "figures": [p.name for p in written],
     }
-    (out_dir / "summary.txt").write_text(text + "\n")
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    write_atomic(out_dir / "summary.txt", text + "\n")
+    write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return written + [out_dir / "summary.txt", out_dir / "summary.json"]

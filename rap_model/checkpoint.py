@@ -20,9 +20,11 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as save_safetensors
 
 from . import __version__
+from .atomic_io import atomic_write, write_atomic
 from .layers import fourier_dim
 from .model import MODEL_CONFIGS, ModelConfig, RAPModel
 
@@ -70,13 +72,14 @@ def save_checkpoint(model: RAPModel, path: str | os.PathLike, format: str = "nat
     if format == "native":
         path.mkdir(parents=True, exist_ok=True)
         # Weights first, config last and each by rename: a folder with config.json is complete.
-        _write_atomic(path / WEIGHTS_FILE, lambda tmp: save_file(weights, tmp, metadata={"format": "pt"}))
-        _write_atomic(path / CONFIG_FILE, lambda tmp: Path(tmp).write_text(json.dumps(metadata, indent=2) + "\n"))
+        write_atomic(path / WEIGHTS_FILE, save_safetensors(weights, metadata={"format": "pt"}))
+        write_atomic(path / CONFIG_FILE, json.dumps(metadata, indent=2) + "\n")
     else:
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = {"state_dict": {RAP_PREFIX + key: value for key, value in weights.items()},
                    RAP_METADATA_KEY: metadata}
-        _write_atomic(path, lambda tmp: torch.save(payload, tmp))
+        with atomic_write(path) as f:
+            torch.save(payload, f)
     return path
 
 
@@ -217,12 +220,6 @@ def _config_from_metadata(metadata: dict, source: str) -> ModelConfig:
         return ModelConfig.from_dict(metadata["model"])
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f"{source}: bad model config ({error})") from None
-
-
-def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(str(tmp))
-    os.replace(tmp, path)
 
 
 def _some(items: list[str], keep: int = 3) -> str:

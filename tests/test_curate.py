@@ -162,7 +162,7 @@ def test_resume_after_kill_9_gives_the_uninterrupted_samples(synthetic, tmp_path
     assert not (out / "manifest.parquet").exists()
 
     assert curate(*args, "--out", out) == 0
-    assert not list((out / "shards").glob("*.tmp"))
+    assert not list((out / "shards").glob("*.tmp.*"))
     assert_same_samples(reference, out)
     samples, _, _ = read_manifest(out)
     assert samples["key"].is_unique

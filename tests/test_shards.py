@@ -264,8 +264,8 @@ def test_scan_of_interrupted_run_and_resume_reproduce_the_uninterrupted_shards(t
         shutil.copy(record.path, run)
         shutil.copy(record.path.with_name(record.name + ".json"), run)
     shutil.copy(reference[2].path, run)
-    (run / (reference[3].name + ".tmp")).write_bytes(reference[3].path.read_bytes()[:700])
-    (run / (reference[2].name + ".json.tmp")).write_bytes(b'{"format": ')
+    (run / (reference[3].name + ".tmp.4242")).write_bytes(reference[3].path.read_bytes()[:700])
+    (run / (reference[2].name + ".json.tmp.4242")).write_bytes(b'{"format": ')
     (run / "other-prefix-000000.tar").write_bytes(b"not ours")
 
     completed = scan_completed(run, PREFIX)

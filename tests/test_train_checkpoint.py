@@ -95,9 +95,9 @@ def test_prune_keeps_the_last_k_and_clears_stale_temporaries(tmp_path):
     for step in (1, 2, 3, 10):
         save_state(state, checkpoint_path(tmp_path, step))
     save_state(state, checkpoint_path(tmp_path, 1, "diagnostic"))
-    (tmp_path / "step_000000011.pt.tmp123").write_bytes(b"half")
+    (tmp_path / "step_000000011.pt.tmp.123").write_bytes(b"half")
     removed = prune_checkpoints(tmp_path, keep_last=2)
-    assert sorted(p.name for p in removed) == ["step_000000001.pt", "step_000000002.pt", "step_000000011.pt.tmp123"]
+    assert sorted(p.name for p in removed) == ["step_000000001.pt", "step_000000002.pt", "step_000000011.pt.tmp.123"]
     assert [p.name for p in list_checkpoints(tmp_path)] == ["step_000000010.pt", "step_000000003.pt"]
     assert [p.name for p in list_checkpoints(tmp_path, "diagnostic")] == ["diagnostic_step_000000001.pt"]
 

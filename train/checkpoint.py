@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from rap_model import __version__
+from rap_model.atomic_io import atomic_write, is_temporary, target_of
 from rap_model.checkpoint import CheckpointError
 
 STATE_FORMAT = "rap-train-state"
@@ -58,20 +59,8 @@ def save_state(state: dict, path: str | os.PathLike) -> Path:
     """Write `state` to `path` through a temporary file in the same folder (fsync, rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    try:
-        with open(temporary, "wb") as handle:
-            torch.save(state, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-    directory = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(directory)  # make the rename itself durable
-    finally:
-        os.close(directory)
+    with atomic_write(path) as handle:
+        torch.save(state, handle)
     return path
 
 
@@ -134,7 +123,7 @@ def prune_checkpoints(directory: str | os.PathLike, keep_last: int) -> list[Path
     directory = Path(directory)
     removed = list_checkpoints(directory)[keep_last:]
     if directory.is_dir():
-        removed += [path for path in directory.iterdir() if ".pt.tmp" in path.name]
+        removed += [path for path in directory.iterdir() if is_temporary(path) and target_of(path).suffix == ".pt"]
     for path in removed:
         path.unlink(missing_ok=True)
     return removed

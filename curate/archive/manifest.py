@@ -23,6 +23,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from rap_model.atomic_io import atomic_write, write_atomic
+
 from .errors import ArchiveError
 from .sample_format import MEMBERS, member_stem
 from .shards import ShardRecord
@@ -153,14 +155,10 @@ def _write_tables(out_dir: Path, samples: pa.Table, shards: pa.Table, run_info: 
         (out_dir / SHARDS_FILE, shards.replace_schema_metadata(metadata)),
         (out_dir / MANIFEST_FILE, samples.replace_schema_metadata(metadata)),
     ]
-    run_file = out_dir / RUN_INFO_FILE
-    temporary = run_file.with_name(run_file.name + ".tmp")
-    temporary.write_bytes(encoded)
-    os.replace(temporary, run_file)
+    write_atomic(out_dir / RUN_INFO_FILE, encoded)
     for path, table in outputs:
-        temporary = path.with_name(path.name + ".tmp")
-        pq.write_table(table, temporary)
-        os.replace(temporary, path)
+        with atomic_write(path) as f:
+            pq.write_table(table, f)
     return out_dir / MANIFEST_FILE
 
 

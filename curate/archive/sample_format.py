@@ -98,7 +98,8 @@ class Sample:
         return out
 
 
-def _json_default(value):
+def json_default(value):
+    """numpy values as plain JSON (for json.dumps' default=)."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -112,7 +113,7 @@ def encode_meta(key: str, meta: dict) -> bytes:
     if "key" in meta and meta["key"] != key:
         raise ArchiveError(f"sample {key}: meta.json has key {meta['key']!r}")
     try:
-        text = json.dumps({**meta, "key": key}, sort_keys=True, allow_nan=False, default=_json_default)
+        text = json.dumps({**meta, "key": key}, sort_keys=True, allow_nan=False, default=json_default)
     except (TypeError, ValueError) as e:
         raise ArchiveError(f"sample {key}: meta.json: {e}") from None
     return text.encode("utf-8")

@@ -1,6 +1,6 @@
 """Atomic, deterministic WebDataset tar shards, and the resume scan that finds the completed ones.
 
-A shard `PREFIX-000012.tar` is written as `PREFIX-000012.tar.tmp` and renamed when complete; then its
+A shard `PREFIX-000012.tar` is written as a temporary (rap_model.atomic_io: `PREFIX-000012.tar.tmp.PID`) and renamed when complete; then its
 sidecar `PREFIX-000012.tar.json` (sample count, byte size, sha256 and one manifest row per sample:
 byte offset and size of every member's data and of the sample's whole span) is written under a
 temporary name and renamed too. A tar counts as complete only with a matching sidecar, so an
@@ -17,13 +17,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
 import tarfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from rap_model.atomic_io import AtomicFile, is_temporary, target_of, write_atomic
 
 from .errors import ArchiveError
 from .sample_format import MEMBERS, check_key, member_stem
@@ -126,23 +127,6 @@ def _encode_sample_tar(key: str, members: dict[str, bytes]) -> tuple[bytes, dict
     return b"".join(parts), offsets
 
 
-def _fsync_directory(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    with open(temporary, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(temporary, path)
-
-
 def _sidecar_path(tar_path: Path) -> Path:
     return tar_path.with_name(tar_path.name + ".json")
 
@@ -204,7 +188,7 @@ class ShardWriter:
         if self._file is None:
             self._open_shard()
         span_offset = self._size
-        self._file.write(blob)
+        self._file.file.write(blob)
         self._hash.update(blob)
         self._size += len(blob)
         self._keys.add(key)
@@ -224,8 +208,7 @@ class ShardWriter:
     def abort(self) -> None:
         """Drop the open shard's temporary; completed shards stay."""
         if self._file is not None:
-            self._file.close()
-            self._path.with_name(self._path.name + ".tmp").unlink(missing_ok=True)
+            self._file.abort()
             self._file = None
 
     def __enter__(self) -> ShardWriter:
@@ -243,21 +226,18 @@ class ShardWriter:
             if existing.exists():
                 raise ArchiveError(f"{existing}: exists already; resume with scan_completed() and its next index")
         self._path = path
-        self._file = open(path.with_name(path.name + ".tmp"), "wb")
+        self._file = AtomicFile(path)
         self._hash = hashlib.sha256()
         self._size = 0
         self._rows = []
 
     def _finish_shard(self) -> None:
         ending = b"\0" * (_archive_size(self._size) - self._size)
-        self._file.write(ending)
+        self._file.file.write(ending)
         self._hash.update(ending)
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        self._file.commit()
         self._file = None
         size = self._size + len(ending)
-        os.replace(self._path.with_name(self._path.name + ".tmp"), self._path)
         record = ShardRecord(
             path=self._path,
             index=self._next_index,
@@ -276,8 +256,7 @@ class ShardWriter:
             "sha256": record.sha256,
             "rows": list(record.rows),
         }
-        _write_atomically(_sidecar_path(self._path), json.dumps(sidecar, sort_keys=True, allow_nan=False).encode())
-        _fsync_directory(self.directory)
+        write_atomic(_sidecar_path(self._path), json.dumps(sidecar, sort_keys=True, allow_nan=False).encode())
         self._records.append(record)
         self._next_index += 1
 
@@ -328,15 +307,15 @@ def scan_completed(
     directory = Path(directory)
     if not directory.is_dir():
         return []
-    pattern = re.compile(rf"^{re.escape(prefix)}-(\d{{{INDEX_DIGITS},}})\.tar(\.tmp|\.json|\.json\.tmp)?$")
+    pattern = re.compile(rf"^{re.escape(prefix)}-(\d{{{INDEX_DIGITS},}})\.tar(\.json)?$")
     tars: dict[int, Path] = {}
     sidecars: dict[int, Path] = {}
     for path in directory.iterdir():
-        match = pattern.match(path.name)
+        match = pattern.match(target_of(path).name)
         if match is None:
             continue
         index, suffix = int(match.group(1)), match.group(2)
-        if suffix in (".tmp", ".json.tmp"):
+        if is_temporary(path):
             path.unlink()
         elif suffix == ".json":
             sidecars[index] = path

@@ -52,6 +52,7 @@ from .base import ScanFileSource
 from .cloud_io import CLOUD_SUFFIXES
 from .point_time import POINT_TIME_WINDOW, TIME_FIELDS, TIME_UNITS, absolute_point_times
 from .poses_io import read_poses, read_times
+from .registry import SourceType, register
 from .trajectory import Trajectory
 
 DEFAULT_SWEEP_PERIOD = 0.1  # s, for a single-frame sequence or one without frame times
@@ -246,3 +247,12 @@ class FolderSource(ScanFileSource):
                                 f"|t| <= {POINT_TIME_WINDOW} sweep periods, else absolute"),
             "deskewed": self.deskewed,
         }
+
+
+register(SourceType(
+    name="folder",
+    summary="a folder of .pcd/.ply/.bin/.npy scans (or a folder of such folders) plus a KITTI, 4x4 or TUM poses file",
+    sequences=folder_sequences,
+    open=lambda spec: FolderSource(spec.root, spec.sequence, dataset=spec.dataset, poses=spec.poses, times=spec.times,
+                                   point_time=spec.point_time),
+))

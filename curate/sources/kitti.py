@@ -20,6 +20,7 @@ from ..errors import CurationError
 from ..frames import Frame
 from .base import ScanFileSource
 from .poses_io import read_poses, read_times
+from .registry import SourceType, register
 
 
 def kitti_sequences(root: str | Path) -> list[str]:
@@ -162,3 +163,11 @@ class KittiSource(ScanFileSource):
             "pose_convention": "inv(Tr) @ P @ Tr (camera-0 poses to LiDAR)",
             "deskewed": self.deskewed,
         }
+
+
+register(SourceType(
+    name="kitti",
+    summary="KITTI odometry layout: ROOT/sequences/XX/velodyne/*.bin, calib.txt, times.txt; ROOT/poses/XX.txt",
+    sequences=kitti_sequences,
+    open=lambda spec: KittiSource(spec.root, spec.sequence, dataset=spec.dataset, poses=spec.poses, times=spec.times),
+))

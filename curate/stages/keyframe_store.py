@@ -7,12 +7,13 @@ so a killed run leaves only whole records behind.
 
 from __future__ import annotations
 
-import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from rap_model.atomic_io import atomic_write
 
 
 @dataclass
@@ -47,9 +48,8 @@ class KeyframeStore:
         return self._path(frame, what).exists()
 
     def _save(self, path: Path, **arrays) -> None:
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        with atomic_write(path) as f:
+            np.savez(f, **arrays)
 
     def put_frame(self, record: KeyframeRecord) -> None:
         self._save(

@@ -20,7 +20,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import CurationError
-from ..sources import SYNTHETIC_SUMMARY
+from ..sources.synthetic import SYNTHETIC_SUMMARY
 from ..sources.cloud_io import write_kitti_bin, write_ply
 from ..sources.kitti import camera_poses_from_lidar
 from ..sources.poses_io import write_kitti_poses, write_times, write_tum_poses

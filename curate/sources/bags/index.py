@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,10 +20,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from rap_model.atomic_io import atomic_write
+
 from ...errors import CurationError
+from ..trajectory import Trajectory
 from .container import header_stamp, ns_to_seconds, open_container
 from .files import RecordingFiles
-from ..trajectory import Trajectory
 from .poses import POSE_MSGTYPES, PoseSamples, file_trajectory, tf_trajectory, topic_trajectory
 from .transforms import TransformBuffer
 
@@ -56,11 +57,10 @@ class RecordingIndex:
         info = dict(self.info, files=asdict(self.files) | {"paths": [str(p) for p in self.files.paths]},
                     topic=self.topic, msgtype=self.msgtype, sweep_period=self.sweep_period,
                     trajectory_origin=self.trajectory.origin)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, locators=self.locators, stamps=self.stamps, poses=self.poses,
-                 trajectory_times=self.trajectory.times, trajectory_poses=self.trajectory.poses,
-                 info=np.array(json.dumps(info)))
-        os.replace(tmp, path)
+        with atomic_write(path) as f:
+            np.savez(f, locators=self.locators, stamps=self.stamps, poses=self.poses,
+                     trajectory_times=self.trajectory.times, trajectory_poses=self.trajectory.poses,
+                     info=np.array(json.dumps(info)))
 
     @classmethod
     def load(cls, path: Path) -> RecordingIndex:

@@ -8,16 +8,19 @@ the cloud has a time field, so the pipeline deskews it from its own point times 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from ...config import RecordingConfig
+from ...config import POSE_SOURCES, TIME_UNITS, RecordingConfig
 from ...errors import FrameError
 from ...frames import Frame
 from ..base import PosedFrames
+from ..registry import PrepareContext, SourceOption, SourceSpec, SourceType, register
 from .container import open_container
-from .index import RecordingIndex
+from .files import find_recordings
+from .index import RecordingIndex, ensure_index
 
 
 class RecordingSource(PosedFrames):
@@ -79,3 +82,37 @@ class RecordingSource(PosedFrames):
             "warnings": info["warnings"],
             "deskewed": self.deskewed,
         }
+
+
+def prepare_recording(spec: SourceSpec, context: PrepareContext) -> SourceSpec:
+    """The recording's index, built once (or reused) in OUT/state/, for every process to open."""
+    config = context.config
+    files = find_recordings(spec.source_type, spec.root)[spec.sequence]
+    path = context.state_dir / f"{spec.dataset}-{spec.sequence}.recording.npz"
+    odometry = {"max_range": config.recording.odometry_max_range, "min_range": config.deskew.min_range,
+                "threads": context.threads}
+    ensure_index(path, files, config.recording, poses_file=spec.poses, odometry=odometry, progress=context.progress)
+    return replace(spec, index=str(path), recording=config.recording)
+
+
+def open_recording(spec: SourceSpec) -> RecordingSource:
+    return RecordingSource(spec.index, dataset=spec.dataset, layout=spec.source_type, recording=spec.recording)
+
+
+RECORDING_OPTIONS = (
+    SourceOption("--topic", "topic", "PointCloud2 topic (default: the recording's only one)"),
+    SourceOption("--pose-source", "poses", "auto (default): --poses FILE, else --pose-topic, else /tf; kiss-icp: "
+                 "LiDAR odometry", POSE_SOURCES),
+    SourceOption("--base-frame", "base_frame", "tf: the fixed frame (default: the root of the LiDAR's tf tree)"),
+    SourceOption("--lidar-frame", "lidar_frame", "the LiDAR's tf frame (default: the clouds' header.frame_id)"),
+    SourceOption("--pose-topic", "pose_topic", "nav_msgs/Odometry or geometry_msgs/PoseStamped topic"),
+    SourceOption("--pose-frame", "pose_frame", "the frame the pose topic's poses are of (default: Odometry's child "
+                 "frame, else the LiDAR's)"),
+    SourceOption("--point-time-unit", "point_time_unit", "unit of the per-point time field (default: detected)",
+                 TIME_UNITS),
+)
+
+for _name, _summary in (("rosbag", "ROS1 .bag files (split parts merged) and ROS2 bag folders (sqlite3, mcap)"),
+                        ("mcap", "bare .mcap files (a truncated one is salvaged)")):
+    register(SourceType(name=_name, summary=_summary, sequences=lambda root, name=_name: list(find_recordings(name, root)),
+                        open=open_recording, prepare=prepare_recording, options=RECORDING_OPTIONS))

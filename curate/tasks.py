@@ -1,0 +1,173 @@
+"""The two units of work the pool runs, as typed tasks and results:
+
+- KeyframeTask -> KeyframeResult: read one keyframe, deskew it, voxelize it, store its overlap keys and
+  (for scan samples) its keypoints and descriptors in the KeyframeStore; once per keyframe.
+- SampleTask -> SampleResult: one accepted sample's views (a keyframe, or F keyframes accumulated), their
+  keypoints and descriptors, encoded as shard members with its manifest row.
+
+Each worker process keeps its opened source between tasks (sources are re-opened per process from their
+SourceSpec, never pickled) and its built descriptor (curate.stages.features).
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+from dataclasses import dataclass
+
+import numpy as np
+
+from rap_model.seeding import int_seed
+
+from .archive import encode_sample, sample_row
+from .config import KINDS, CurateConfig
+from .errors import FrameError
+from .sources import SourceSpec
+from .stages.deskew import deskew_frame, wants_deskew
+from .stages.features import describe_view
+from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
+from .stages.overlap import voxel_keys
+from .stages.views import accumulate_view
+from .timing import StageTimer
+
+_OPEN: dict = {}  # this process's opened source: {"spec": SourceSpec, "source": FrameSource}
+
+
+def init_worker(threads: int) -> None:
+    # open3d and kiss-icp start their own threads; one per worker keeps the pool from oversubscribing.
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(threads)
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+
+
+def _source(spec: SourceSpec):
+    if _OPEN.get("spec") != spec:
+        _OPEN.update(spec=spec, source=spec.open())
+    return _OPEN["source"]
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def view_seed(config: CurateConfig, dataset: str, sequence: str, *indices: int) -> int:
+    """The descriptor seed of a view (rap_model.seeding): scan views by keyframe, submap views by sample and view."""
+    return int_seed(config.seed, dataset, sequence, KINDS.index(config.kind), *indices)
+
+
+@dataclass(frozen=True)
+class KeyframeTask:
+    spec: SourceSpec
+    frame: int
+    config: CurateConfig
+    store_dir: str
+    scan_features: bool  # also keypoints + descriptors of the keyframe as a scan view
+
+
+@dataclass
+class KeyframeResult:
+    frame: int
+    error: str | None  # a bad frame (FrameError), for --on-error
+    seconds: dict
+    peak_rss_mb: float
+
+
+def prepare_keyframe(task: KeyframeTask) -> KeyframeResult:
+    config, timer = task.config, StageTimer()
+    source = _source(task.spec)
+    store = KeyframeStore(task.store_dir)
+    try:
+        with timer("read"):
+            frame = source.read(task.frame)
+        if wants_deskew(config.deskew, source.deskewed, frame):
+            with timer("deskew"):
+                frame = deskew_frame(frame, *source.trajectory, config.deskew)
+        with timer("views"):
+            from rap_model.features.keypoints import voxel_downsample
+
+            points = voxel_downsample(frame.points, config.features.voxel_size)
+            if len(points) == 0:
+                raise FrameError(f"{task.spec.sequence}/{task.frame}: no points left after deskewing and voxelization",
+                                 task.spec.sequence, task.frame)
+            world = points.astype(np.float64) @ frame.pose[:3, :3].T + frame.pose[:3, 3]
+            keys = voxel_keys(world, config.search.overlap_voxel(config.features.voxel_size))
+        store.put_frame(KeyframeRecord(task.frame, frame.pose, points, keys, world.mean(axis=0)))
+        if task.scan_features:
+            with timer("descriptors"):
+                view = describe_view(points, config, view_seed(config, task.spec.dataset, task.spec.sequence, task.frame))
+                store.put_scan_features(task.frame, ScanFeatures(view.keypoints, view.features))
+    except FrameError as e:
+        message = str(e) if e.sequence is not None else f"sequence {task.spec.sequence}: {e}"
+        return KeyframeResult(task.frame, message, timer.as_dict(), peak_rss_mb())
+    return KeyframeResult(task.frame, None, timer.as_dict(), peak_rss_mb())
+
+
+@dataclass(frozen=True)
+class SampleTask:
+    key: str
+    index: int  # the sample's position in the search result
+    intervals: list  # per view, its keyframe indices (one for scan samples)
+    overlap: np.ndarray  # (N, N) voxel IoU
+    config: CurateConfig
+    store_dir: str
+    meta_base: dict  # what every sample of the (sequence, kind) shares
+    split: str
+
+
+@dataclass
+class SampleResult:
+    key: str
+    members: dict  # shard member name -> bytes
+    row: dict  # the manifest row
+    seconds: dict
+    peak_rss_mb: float
+
+
+def build_sample(task: SampleTask) -> SampleResult:
+    config, timer = task.config, StageTimer()
+    store = KeyframeStore(task.store_dir)
+    meta_base = task.meta_base
+    poses, keypoints, features, dense, views_meta = [], [], [], [], []
+    for view_index, frames in enumerate(task.intervals):
+        reference = frames[len(frames) // 2]
+        if config.kind == "scan":
+            with timer("views"):
+                record = store.frame(reference)
+                scan = store.scan_features(reference)
+            view_points, view_keypoints, view_features, pose = record.points, scan.keypoints, scan.features, record.pose
+        else:
+            with timer("views"):
+                records = [store.frame(f) for f in frames]
+                view_points = accumulate_view([r.points for r in records], [r.pose for r in records],
+                                              len(frames) // 2, config.features.voxel_size)
+                pose = records[len(frames) // 2].pose
+            with timer("descriptors"):
+                seed = view_seed(config, meta_base["dataset"], meta_base["sequence"], task.index, view_index)
+                view = describe_view(view_points, config, seed)
+            view_keypoints, view_features = view.keypoints, view.features
+        poses.append(pose)
+        keypoints.append(view_keypoints)
+        features.append(view_features)
+        dense.append(view_points)
+        views_meta.append({"frames": [int(f) for f in frames], "reference_frame": int(reference)})
+    with timer("encode"):
+        sizes = np.array([len(k) for k in keypoints], np.int32)
+        meta = dict(meta_base, key=task.key, split=task.split, views=views_meta, overlap=task.overlap.round(6).tolist())
+        members = encode_sample(
+            task.key,
+            meta,
+            poses=np.stack(poses).astype(np.float64),
+            view_sizes=sizes,
+            keypoints=np.concatenate(keypoints).astype(np.float32),
+            features=np.concatenate(features).astype(np.float32),
+            dense=np.concatenate(dense).astype(np.float32) if config.output.store_dense else None,
+            dense_sizes=np.array([len(d) for d in dense], np.int32) if config.output.store_dense else None,
+        )
+        row = sample_row(split=task.split, dataset=meta_base["dataset"], sequence=meta_base["sequence"],
+                         kind=config.kind, view_sizes=sizes, overlap=task.overlap,
+                         descriptor=meta_base["descriptor"]["name"], descriptor_dim=int(meta_base["descriptor"]["dim"]),
+                         sum_sq_view_tokens=int((sizes.astype(np.int64) ** 2).sum()),
+                         descriptor_id=meta_base["descriptor_id"])
+    return SampleResult(task.key, members, row, timer.as_dict(), peak_rss_mb())
