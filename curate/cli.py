@@ -107,7 +107,7 @@ def synth_parser() -> argparse.ArgumentParser:
                    help="write the variant with per-point time and real motion distortion (folder layout, PLY with a t field; with --container: clouds with per-point time) with its undistorted truth, instead of the KITTI layout")
     p.add_argument("--container", choices=CONTAINERS, default=None,
                    help="write one sequence as a robot recording (PointCloud2, /tf, /tf_static, odometry) in this container")
-    p.add_argument("--layout", default=None, help="PointCloud2 field layout of the clouds (--container; default velodyne; see curate.sources.bags.pointcloud2.LAYOUTS)")
+    p.add_argument("--layout", default=None, help="PointCloud2 field layout of the clouds (--container; default velodyne; see curate.sources.bags.pointcloud2.DRIVER_LAYOUTS)")
     p.add_argument("--stamp-at", choices=STAMP_AT, default=None, help="cloud header stamp at the sweep end (default) or start (--container)")
     p.add_argument("--organized", action="store_true", help="organized clouds, height = beams, NaN for missing returns (--container)")
     p.add_argument("--split-every", type=int, default=None, help="rosbag1: a new bag part every N scans, like rosbag record --split")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from curate.sources.bags.pointcloud2 import (
-    LAYOUTS,
+    DRIVER_LAYOUTS,
     POINTFIELD_DTYPES,
     CloudLayout,
     EncodedCloud,
@@ -57,10 +57,10 @@ def expect_close(decoded, points, times, layout):
 # ----------------------------------------------------------------------------------------- round trips
 
 
-@pytest.mark.parametrize("name", sorted(LAYOUTS))
+@pytest.mark.parametrize("name", sorted(DRIVER_LAYOUTS))
 @pytest.mark.parametrize("bigendian", [False, True])
 def test_round_trip_every_layout(name, bigendian):
-    layout = LAYOUTS[name]
+    layout = DRIVER_LAYOUTS[name]
     points, times = scan(60, seed=1, nan_every=7)
     stamp = stamp_for(layout, times)
     point_time = times if layout.time_field else None
@@ -72,10 +72,10 @@ def test_round_trip_every_layout(name, bigendian):
     expect_close(decoded, points, times, layout)
 
 
-@pytest.mark.parametrize("name", sorted(LAYOUTS))
+@pytest.mark.parametrize("name", sorted(DRIVER_LAYOUTS))
 def test_organized_cloud_with_row_padding(name):
     """height > 1 and row_step > width * point_step: padding bytes (set to 0xFF, NaN if read as floats) are skipped."""
-    layout = LAYOUTS[name]
+    layout = DRIVER_LAYOUTS[name]
     points, times = scan(8 * 12, seed=2, nan_every=5)
     stamp = stamp_for(layout, times)
     encoded = encode_pointcloud2(points, layout, stamp=stamp, point_time=times if layout.time_field else None,
@@ -89,7 +89,7 @@ def test_organized_cloud_with_row_padding(name):
 
 
 def test_other_fields_filled_deterministically():
-    layout = LAYOUTS["ouster"]
+    layout = DRIVER_LAYOUTS["ouster"]
     points, times = scan(4 * 5, seed=3)
     intensity = np.arange(20, dtype=np.float32) * 1.5
     first = encode_pointcloud2(points, layout, stamp=times.min(), point_time=times, intensity=intensity, height=4)
@@ -106,7 +106,7 @@ def test_other_fields_filled_deterministically():
 
 
 def test_nan_points_written_as_nan_and_removed_with_their_time():
-    layout = LAYOUTS["velodyne"]
+    layout = DRIVER_LAYOUTS["velodyne"]
     points, times = scan(10, seed=4)
     points[[0, 4]] = np.nan
     points[7, 2] = np.inf
@@ -121,7 +121,7 @@ def test_nan_points_written_as_nan_and_removed_with_their_time():
 
 
 def test_float64_coordinates_big_endian_bytes():
-    layout = LAYOUTS["xyz64_be_us"]
+    layout = DRIVER_LAYOUTS["xyz64_be_us"]
     points = np.array([[1.0, -2.0, 3.0], [0.5, 0.25, -0.125]])
     times = EPOCH + np.array([0.0, 0.05])
     encoded = encode_pointcloud2(points, layout, stamp=EPOCH, point_time=times, bigendian=True)
@@ -175,7 +175,7 @@ def test_decode_deserialized_rosbags_message(store, ros1, name):
     from rosbags.typesys import Stores, get_typestore
 
     typestore = get_typestore(getattr(Stores, store))
-    layout = LAYOUTS[name]
+    layout = DRIVER_LAYOUTS[name]
     points, _ = scan(6 * 9, seed=6, nan_every=4)
     stamp_ns = int(EPOCH) * 10**9 + 150_000_000  # a header stamp as the recording stores it
     stamp = stamp_ns / 1e9
@@ -200,7 +200,7 @@ def test_decode_deserialized_rosbags_message(store, ros1, name):
 
 def test_decode_speed_sanity_120k_points():
     """A 120k-point organized Ouster-like cloud decodes (vectorized; no timing asserted: see bench/)."""
-    layout = LAYOUTS["ouster"]
+    layout = DRIVER_LAYOUTS["ouster"]
     points, times = scan(64 * 1875, seed=7, nan_every=11)
     encoded = encode_pointcloud2(points, layout, stamp=float(times.min()), point_time=times, height=64)
     decoded = decode_pointcloud2(encoded, stamp=float(times.min()), sweep_period=SWEEP)
@@ -219,7 +219,7 @@ def message_with(encoded: EncodedCloud, **changes):
 def ouster_cloud() -> tuple[EncodedCloud, float]:
     points, times = scan(10, seed=8)
     stamp = float(times.min())
-    return encode_pointcloud2(points, LAYOUTS["ouster"], stamp=stamp, point_time=times), stamp
+    return encode_pointcloud2(points, DRIVER_LAYOUTS["ouster"], stamp=stamp, point_time=times), stamp
 
 
 def bad_fields(encoded: EncodedCloud, name: str, **changes) -> list[FieldSpec]:
@@ -265,16 +265,16 @@ def test_inconsistent_times_name_the_field(ouster_cloud):
 def test_bad_encode_input():
     points, times = scan(12, seed=9)
     with pytest.raises(ValueError, match=r"stores per-point time in 't': give point_time"):
-        encode_pointcloud2(points, LAYOUTS["ouster"], stamp=EPOCH)
+        encode_pointcloud2(points, DRIVER_LAYOUTS["ouster"], stamp=EPOCH)
     with pytest.raises(ValueError, match=r"12 points do not make 5 rows"):
-        encode_pointcloud2(points, LAYOUTS["xyz"], stamp=EPOCH, height=5)
+        encode_pointcloud2(points, DRIVER_LAYOUTS["xyz"], stamp=EPOCH, height=5)
     with pytest.raises(ValueError, match=r"has no per-point time field"):
-        encode_pointcloud2(points, LAYOUTS["xyz"], stamp=EPOCH, point_time=times)
+        encode_pointcloud2(points, DRIVER_LAYOUTS["xyz"], stamp=EPOCH, point_time=times)
     with pytest.raises(ValueError, match=r"field 't' \(uint32\) cannot hold per-point times -\d+\.\.\d+ ns"):
-        encode_pointcloud2(points, LAYOUTS["ouster"], stamp=float(times.max()), point_time=times)  # negative offsets
+        encode_pointcloud2(points, DRIVER_LAYOUTS["ouster"], stamp=float(times.max()), point_time=times)  # negative offsets
     with pytest.raises(ValueError, match=r"expected \(P, 3\)"):
-        encode_pointcloud2(points[:, :2], LAYOUTS["xyz"], stamp=EPOCH)
-    bad = CloudLayout("bad", LAYOUTS["xyz"].fields, 10, None, None, False)
+        encode_pointcloud2(points[:, :2], DRIVER_LAYOUTS["xyz"], stamp=EPOCH)
+    bad = CloudLayout("bad", DRIVER_LAYOUTS["xyz"].fields, 10, None, None, False)
     with pytest.raises(ValueError, match=r"field 'z' \(offset 8, 4 bytes\) does not fit point_step 10"):
         encode_pointcloud2(points, bad, stamp=EPOCH)
 

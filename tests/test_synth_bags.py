@@ -9,7 +9,7 @@ from rosbags.highlevel import AnyReader
 
 from curate.cli import main as curate_main
 from curate.errors import CurationError
-from curate.sources.bags.pointcloud2 import LAYOUTS, decode_pointcloud2
+from curate.sources.bags.pointcloud2 import DRIVER_LAYOUTS, decode_pointcloud2
 from curate.sources.cloud_io import read_cloud, read_kitti_bin
 from curate.sources.poses_io import quaternion_to_matrix
 from curate.synth.bags import CONTAINERS, EPOCH_NS, EXTRINSIC, BagContent, truncate_file, write_synthetic_bag
@@ -92,7 +92,7 @@ def test_clouds_hold_the_folder_layout_points_and_times(recording, reference):
     np.testing.assert_array_equal([stamp_ns(c.header) for c in clouds], recording["stamps_ns"])
     truth = np.load(recording["truth_points"])
     for k, msg in enumerate(clouds):
-        assert msg.header.frame_id == "lidar" and msg.height == 1 and msg.point_step == LAYOUTS["velodyne"].point_step
+        assert msg.header.frame_id == "lidar" and msg.height == 1 and msg.point_step == DRIVER_LAYOUTS["velodyne"].point_step
         ply = read_cloud(reference / "folder" / "sequences" / "00" / "scans" / f"{k:06d}.ply")
         decoded = decode(msg)
         np.testing.assert_array_equal(decoded.points, ply.points)
@@ -149,17 +149,17 @@ def test_tf_odometry_and_pose_topics_give_the_true_lidar_poses(recording):
 
 
 def test_undistorted_recording_holds_the_kitti_points_in_every_layout(reference, tmp_path):
-    for name in sorted(LAYOUTS):
+    for name in sorted(DRIVER_LAYOUTS):
         content = BagContent(layout=name, extra_topics=False, odometry_topic=None, bigendian=name == "xyz64_be_us")
         info = write_synthetic_bag(tmp_path / f"{name}.mcap", "mcap", frames=2, seed=SEED, distorted=False,
                                    content=content, lidar=SMALL)
         for k, msg in enumerate(read_topic(info, "/points")):
             kitti = read_kitti_bin(reference / "kitti" / "sequences" / "00" / "velodyne" / f"{k:06d}.bin")
             # Every point at the frame time: a zero span does not tell the unit, so it is given.
-            decoded = decode(msg, time_unit=LAYOUTS[name].time_unit or "auto")
-            assert msg.is_bigendian == content.bigendian and msg.point_step == LAYOUTS[name].point_step
+            decoded = decode(msg, time_unit=DRIVER_LAYOUTS[name].time_unit or "auto")
+            assert msg.is_bigendian == content.bigendian and msg.point_step == DRIVER_LAYOUTS[name].point_step
             np.testing.assert_array_equal(decoded.points, kitti[:, :3], err_msg=name)
-            if LAYOUTS[name].time_field is not None:
+            if DRIVER_LAYOUTS[name].time_field is not None:
                 np.testing.assert_allclose(decoded.point_time, stamp_s(msg.header), atol=1e-6, err_msg=name)
         assert set(info["counts"]) == {"/points", "/tf", "/tf_static"}
 

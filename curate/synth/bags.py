@@ -50,10 +50,12 @@ from pathlib import Path
 
 import numpy as np
 
+from rap_model.seeding import rng
+
 from ..errors import CurationError
 from ..sources.bags.container import ns_to_seconds
 from .bag_writers import McapSink, Messages, Rosbag1Sink, Rosbag2Sink
-from .lidar import LidarModel, frame_times, render_scan, sequence_rng, synthetic_sequence
+from .lidar import LidarModel, frame_times, render_scan, synthetic_sequence
 
 CONTAINERS = ("rosbag1", "ros2-sqlite3", "ros2-mcap", "mcap")
 STAMP_AT = ("end", "start")
@@ -87,7 +89,7 @@ class BagContent:
     lidar_frame: str = "lidar"
     base_frame: str = "base_link"
     world_frame: str = "map"  # /tf chain: map -> base_link (dynamic), base_link -> lidar (static)
-    layout: str = "velodyne"  # curate.sources.bags.pointcloud2.LAYOUTS name (float s offsets: any stamp_at)
+    layout: str = "velodyne"  # curate.sources.bags.pointcloud2.DRIVER_LAYOUTS name (float s offsets: any stamp_at)
     tf_rate_hz: float = 50.0  # /tf samples of map -> base_link, NOT aligned with the scan stamps
     odometry_topic: str | None = "/odom"  # nav_msgs/Odometry of base_link in map at the tf samples
     pose_stamped_topic: str | None = None  # geometry_msgs/PoseStamped of the LiDAR at the tf samples
@@ -188,12 +190,12 @@ def _recording_paths(out: Path, container: str, frames: int, split_every: int | 
 def _check_arguments(container: str, frames: int, distorted: bool, content: BagContent, lidar: LidarModel,
                      split_every: int | None):
     """The cloud layout; CurationError for anything that cannot be written."""
-    from ..sources.bags.pointcloud2 import LAYOUTS, POINTFIELD_DTYPES
+    from ..sources.bags.pointcloud2 import DRIVER_LAYOUTS, POINTFIELD_DTYPES
 
     if container not in CONTAINERS:
         raise CurationError(f"synth: unknown container {container!r}; expected one of {', '.join(CONTAINERS)}")
-    if content.layout not in LAYOUTS:
-        raise CurationError(f"synth: unknown PointCloud2 layout {content.layout!r}; expected one of {', '.join(LAYOUTS)}")
+    if content.layout not in DRIVER_LAYOUTS:
+        raise CurationError(f"synth: unknown PointCloud2 layout {content.layout!r}; expected one of {', '.join(DRIVER_LAYOUTS)}")
     if content.stamp_at not in STAMP_AT:
         raise CurationError(f"synth: stamp_at must be one of {', '.join(STAMP_AT)} (got {content.stamp_at!r})")
     if frames < 1:
@@ -204,7 +206,7 @@ def _check_arguments(container: str, frames: int, distorted: bool, content: BagC
         raise CurationError(f"synth: tf_rate_hz must be positive (got {content.tf_rate_hz})")
     if split_every is not None and (container != "rosbag1" or split_every < 1):
         raise CurationError(f"synth: split_every={split_every} needs container rosbag1 and at least 1 scan per part")
-    layout = LAYOUTS[content.layout]
+    layout = DRIVER_LAYOUTS[content.layout]
     time_kinds = [np.dtype(POINTFIELD_DTYPES[f.datatype]).kind for f in layout.fields if f.name == layout.time_field]
     if distorted and content.stamp_at == "end" and layout.time_relative and time_kinds == ["u"]:
         raise CurationError(f"synth: layout {content.layout!r} stores unsigned times after the stamp "
@@ -292,7 +294,7 @@ def write_synthetic_bag(
 
     def cloud(k: int):
         scan = render_scan(raycaster, reflectivity, lidar, trajectory, float(times[k]), distorted,
-                           sequence_rng(seed, sequence, 3, k), directions)
+                           rng(seed, sequence, 3, k), directions)
         stamp = float(ns_to_seconds(stamps_ns[k]))
         points, intensity, after_stamp, order = _cloud_arrays(scan, lidar, content.organized, column_time)
         truth = scan.truth[order]

@@ -18,13 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
+from rap_model.seeding import rng
+
 from .. import __version__
 from ..errors import CurationError
-from ..sources.synthetic import SYNTHETIC_SUMMARY
 from ..sources.cloud_io import write_kitti_bin, write_ply
 from ..sources.kitti import camera_poses_from_lidar
 from ..sources.poses_io import write_kitti_poses, write_times, write_tum_poses
-from .lidar import LidarModel, frame_times, render_scan, sequence_rng, synthetic_sequence
+from ..sources.synthetic import SYNTHETIC_SUMMARY
+from .lidar import LidarModel, frame_times, render_scan, synthetic_sequence
 
 SYNTH_VERSION = 1
 
@@ -62,7 +64,7 @@ def _write_sequence(out: Path, sequence: str, frames: int, seed: int, lidar: Lid
         (sequence_dir / "truth").mkdir()
     counts = []
     for k, t in enumerate(times):
-        noise = sequence_rng(seed, sequence, 3, k)
+        noise = rng(seed, sequence, 3, k)
         scan = render_scan(raycaster, reflectivity, lidar, trajectory, float(t), distorted, noise, directions)
         counts.append(len(scan.points))
         if distorted:

@@ -23,17 +23,19 @@ Conventions (the deskew stage relies on them):
   It is exact where the motion within the sweep has constant body-frame twist; on this trajectory the
   remaining error is a fraction of a millimetre (median) and a few millimetres at most.
 
-Everything is drawn from numpy generators seeded by (seed, crc32(sequence name), purpose[, frame]), so
+Everything is drawn from generators of the one seeding scheme, rap_model.seeding.rng(seed, sequence
+name, purpose[, frame]), so
 the same seed gives byte-identical files, a sequence does not depend on which others are written, and
 the first N frames of a longer run are the frames of an N-frame run.
 """
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass
 
 import numpy as np
+
+from rap_model.seeding import rng
 
 from .scene import Scene, Terrain, Trajectory, build_scene
 
@@ -138,17 +140,13 @@ def render_scan(
 # --------------------------------------------------------------------------------------------- sequences
 
 
-def sequence_rng(seed: int, sequence: str, *purpose: int) -> np.random.Generator:
-    return np.random.default_rng([seed, zlib.crc32(sequence.encode()), *purpose])
-
-
 def frame_times(frames: int, lidar: LidarModel) -> np.ndarray:
     return (np.arange(frames) + 1.0) / lidar.rate_hz
 
 
 def synthetic_sequence(seed: int, sequence: str, lidar: LidarModel) -> tuple[Trajectory, Scene]:
     """The trajectory and scene of one sequence (independent of the number of frames)."""
-    terrain = Terrain.random(sequence_rng(seed, sequence, 0))
-    trajectory = Trajectory.random(sequence_rng(seed, sequence, 1), terrain, lidar.mount_height)
-    scene = build_scene(trajectory, lidar.max_range, sequence_rng(seed, sequence, 2))
+    terrain = Terrain.random(rng(seed, sequence, 0))
+    trajectory = Trajectory.random(rng(seed, sequence, 1), terrain, lidar.mount_height)
+    scene = build_scene(trajectory, lidar.max_range, rng(seed, sequence, 2))
     return trajectory, scene

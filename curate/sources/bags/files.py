@@ -15,7 +15,7 @@ from pathlib import Path
 
 from ...errors import CurationError
 
-LAYOUTS = ("rosbag", "mcap")
+RECORDING_SOURCES = ("rosbag", "mcap")  # the source types this module finds recordings for
 SPLIT_SUFFIX = re.compile(r"^(?P<name>.+)_(?P<part>\d+)$")
 
 
@@ -54,14 +54,14 @@ def _ros1_recordings(bags: list[Path]) -> list[RecordingFiles]:
     return recordings
 
 
-def find_recordings(layout: str, root: str | Path) -> dict[str, RecordingFiles]:
-    """Sequence name -> recording, for every recording of `layout` at `root` (see the module docstring)."""
+def find_recordings(source_type: str, root: str | Path) -> dict[str, RecordingFiles]:
+    """Sequence name -> recording, for every recording of `source_type` at `root` (see the module docstring)."""
     root = Path(root)
-    if layout not in LAYOUTS:
-        raise CurationError(f"unknown recording layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
+    if source_type not in RECORDING_SOURCES:
+        raise CurationError(f"unknown recording source type {source_type!r}; expected one of {', '.join(RECORDING_SOURCES)}")
     if not root.exists():
         raise CurationError(f"{root}: no such file or folder")
-    if layout == "mcap":
+    if source_type == "mcap":
         files = [root] if root.is_file() else sorted(root.glob("*.mcap"))
         if root.is_file() and root.suffix != ".mcap":
             raise CurationError(f"{root}: not an .mcap file")
@@ -78,7 +78,7 @@ def find_recordings(layout: str, root: str | Path) -> dict[str, RecordingFiles]:
         recordings += [RecordingFiles(_sequence_name(d.name), "rosbag2", (d,))
                        for d in sorted(root.iterdir()) if is_ros2_bag(d)]
     if not recordings:
-        what = ".mcap files" if layout == "mcap" else "ROS1 .bag files or ROS2 bag folders (with metadata.yaml)"
+        what = ".mcap files" if source_type == "mcap" else "ROS1 .bag files or ROS2 bag folders (with metadata.yaml)"
         raise CurationError(f"{root}: no {what}")
     by_name: dict[str, RecordingFiles] = {}
     for recording in recordings:

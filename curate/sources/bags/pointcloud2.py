@@ -6,7 +6,7 @@ strided numpy view of its bytes (no Python loop over points): any field order, p
 organized clouds with height > 1), little- or big-endian. Points with a NaN or infinite coordinate are
 dropped together with their time; the time field's raw values become absolute seconds by
 curate.sources.point_time.absolute_point_times (unit detected or given). encode_pointcloud2 writes the
-same messages from numpy, in the layouts of real drivers (LAYOUTS), for tests and synthetic recordings.
+same messages from numpy, in the layouts of real drivers (DRIVER_LAYOUTS), for tests and synthetic recordings.
 Errors are one-line ValueErrors naming the field; the caller adds the recording, topic and frame.
 """
 
@@ -20,7 +20,7 @@ import numpy as np
 from ..point_time import PER_SECOND, TIME_FIELDS, TIME_UNITS, absolute_point_times
 
 __all__ = [
-    "POINTFIELD_DTYPES", "TIME_FIELDS", "FieldSpec", "CloudLayout", "LAYOUTS", "EncodedCloud", "DecodedCloud",
+    "POINTFIELD_DTYPES", "TIME_FIELDS", "FieldSpec", "CloudLayout", "DRIVER_LAYOUTS", "EncodedCloud", "DecodedCloud",
     "encode_pointcloud2", "decode_pointcloud2",
 ]
 
@@ -77,7 +77,7 @@ _XYZ_F32 = (("x", FLOAT32, 0), ("y", FLOAT32, 4), ("z", FLOAT32, 8))
 # - xyz: pcl::PointXYZ (x y z + 4 bytes of PCL_ADD_POINT4D padding), no time.
 # - xyz64_be_us: no driver; float64 coordinates and uint32 microsecond offsets, meant to be written
 #   big-endian (encode_pointcloud2(..., bigendian=True)) to exercise the less common paths.
-LAYOUTS: dict[str, CloudLayout] = {
+DRIVER_LAYOUTS: dict[str, CloudLayout] = {
     layout.name: layout
     for layout in (
         CloudLayout("xyz", _fields(*_XYZ_F32), 16, None, None, False),
