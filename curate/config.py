@@ -8,19 +8,25 @@ import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import yaml
 
+from rap_model.config_io import ConfigError, apply_overrides, build, deep_merge, errors_as, read_yaml_mapping
 from rap_model.features import KeypointConfig
 
-from .config_io import ConfigError, apply_overrides, build, deep_merge, read_yaml_mapping
-from .errors import CurationError
+from .errors import CurateConfigError, CurationError
 
-KINDS = ("scan", "submap")
-LAYOUTS = ("kitti", "folder", "rosbag", "mcap")
-POSE_SOURCES = ("auto", "tf", "topic", "file", "kiss-icp")
-TIME_UNITS = ("auto", "s", "ms", "us", "ns")
+Kind = Literal["scan", "submap"]
+Layout = Literal["kitti", "folder", "rosbag", "mcap"]
+PoseSource = Literal["auto", "tf", "topic", "file", "kiss-icp"]  # see curate.sources.bags.poses
+TimeUnit = Literal["auto", "s", "ms", "us", "ns"]
+DeskewMode = Literal["auto", "on", "off"]
+Proposal = Literal["local", "uniform"]
+KINDS: tuple[str, ...] = get_args(Kind)
+LAYOUTS: tuple[str, ...] = get_args(Layout)
+POSE_SOURCES: tuple[str, ...] = get_args(PoseSource)
+TIME_UNITS: tuple[str, ...] = get_args(TimeUnit)
 # The keys of a preset's `recording:` mapping that are config defaults; the others document the dataset.
 PRESET_RECORDING_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic")
 
@@ -50,7 +56,7 @@ class SearchConfig:
     v_overlap: float | None = None  # overlap voxel [m]; None means 4 * v_d
     # "local" draws the views near the first one (Algorithm 2's checks unchanged); "uniform" is the
     # literal algorithm, which on a long sequence almost never places N views within d_max.
-    proposal: str = "local"
+    proposal: Proposal = "local"
 
     def overlap_voxel(self, v_d: float) -> float:
         return self.v_overlap if self.v_overlap is not None else 4.0 * v_d
@@ -59,7 +65,7 @@ class SearchConfig:
 @dataclass
 class DeskewConfig:
     # "auto": on where the source has per-point time and is not deskewed already.
-    mode: str = "auto"  # auto | on | off
+    mode: DeskewMode = "auto"
     min_range: float = 0.0
     max_range: float = 1000.0
 
@@ -68,14 +74,14 @@ class DeskewConfig:
 class RecordingConfig:
     """How a recording is read. Presets give a dataset's usual values (manifests/datasets.yaml `recording:`)."""
 
-    source: str | None = None  # layout: kitti | folder | rosbag | mcap; None: the dataset's name decides
+    source: Layout | None = None  # the recording's layout; None: the dataset's name decides
     topic: str | None = None  # PointCloud2 topic; None: the recording's only one
-    poses: str = "auto"  # auto | tf | topic | file | kiss-icp (see curate.sources.bags.poses)
+    poses: PoseSource = "auto"
     base_frame: str | None = None  # tf: the fixed frame; None: the root of the LiDAR frame's tree
     lidar_frame: str | None = None  # None: the clouds' header.frame_id
     pose_topic: str | None = None  # nav_msgs/Odometry or geometry_msgs/PoseStamped
     pose_frame: str | None = None  # the frame the pose topic's poses are of; None: Odometry's child, else the LiDAR
-    point_time_unit: str = "auto"  # auto | s | ms | us | ns
+    point_time_unit: TimeUnit = "auto"
     point_time_field: str | None = None  # None: the first of t, time, timestamp, time_stamp, offset_time
     odometry_max_range: float = 100.0  # poses "kiss-icp": kiss-icp's max_range (its voxel is max_range / 100)
 
@@ -111,7 +117,7 @@ class SplitConfig:
 @dataclass
 class CurateConfig:
     dataset: str = "kitti"
-    kind: str = "scan"
+    kind: Kind = "scan"
     seed: int = 0
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
@@ -174,12 +180,14 @@ def preset_overrides(dataset: str, kind: str) -> dict:
 def parse_assignments(items: list[str]) -> dict:
     """`a.b=1` strings (from `--set`) as a nested dict; values parsed as YAML scalars.
     A leading `scan.` or `submap.` applies the value to that sample kind only."""
-    return apply_overrides({}, items)
+    with errors_as(CurateConfigError):
+        return apply_overrides({}, items)
 
 
 def load_yaml_overrides(path: str | Path, kind: str) -> dict:
     """A config file: nested keys as in CurateConfig; optional `scan:`/`submap:` sections per kind."""
-    return for_kind(read_yaml_mapping(path), kind)
+    with errors_as(CurateConfigError):
+        return for_kind(read_yaml_mapping(path), kind)
 
 
 def for_kind(overrides: dict, kind: str) -> dict:
@@ -190,7 +198,7 @@ def for_kind(overrides: dict, kind: str) -> dict:
 
 def build_config(dataset: str, kind: str, *layers: tuple[str, dict]) -> CurateConfig:
     """Defaults, then the preset row, then each (name, overrides) layer in order; a bad key or value
-    is reported with the name of the layer that holds it."""
+    is reported with the name of the layer that holds it (a CurateConfigError)."""
     if kind not in KINDS:
         raise CurationError(f"unknown sample kind {kind!r}; expected one of {', '.join(KINDS)}")
     values: dict = {}
@@ -198,9 +206,10 @@ def build_config(dataset: str, kind: str, *layers: tuple[str, dict]) -> CurateCo
         try:
             build(CurateConfig, overrides)
         except ConfigError as e:
-            raise ConfigError(f"{name}: {e}") from None
+            raise CurateConfigError(f"{name}: {e}") from None
         values = deep_merge(values, overrides)
-    config = build(CurateConfig, values)
+    with errors_as(CurateConfigError):
+        config = build(CurateConfig, values)
     validate(config)
     return config
 
@@ -217,13 +226,8 @@ def validate(c: CurateConfig) -> None:
         (c.features.voxel_size > 0, "features.voxel_size must be positive"),
         (c.features.k_min <= c.features.k_max, "features.k_min must not exceed features.k_max"),
         (c.kind != "scan" or s.f_max == 1, f"search.f_max is {s.f_max} but scan samples have one keyframe per view (f_max = 1)"),
-        (c.deskew.mode in ("auto", "on", "off"), "deskew.mode must be auto, on or off"),
-        (s.proposal in ("local", "uniform"), "search.proposal must be local or uniform"),
-        (c.recording.source in (None, *LAYOUTS), f"recording.source must be one of {', '.join(LAYOUTS)}"),
-        (c.recording.poses in POSE_SOURCES, f"recording.poses must be one of {', '.join(POSE_SOURCES)}"),
-        (c.recording.point_time_unit in TIME_UNITS, f"recording.point_time_unit must be one of {', '.join(TIME_UNITS)}"),
         (c.output.shard_max_samples >= 1, "output.shard_max_samples must be at least 1"),
-    ]
+    ]  # the choice-valued keys (deskew.mode, search.proposal, recording.*) are Literal fields: `build` checks them
     for ok, message in checks:
         if not ok:
-            raise CurationError(f"config: {message}")
+            raise CurateConfigError(f"config: {message}")

@@ -22,10 +22,14 @@ import functools
 import importlib.util
 import os
 
+from typing import Literal, get_args
+
 import torch
 import torch.nn.functional as F
 
-BACKENDS = ("reference", "torch_varlen", "flash_attn")
+Backend = Literal["reference", "torch_varlen", "flash_attn"]
+AttentionBackend = Literal["auto", Backend]  # what a model or a config may ask for
+BACKENDS: tuple[str, ...] = get_args(Backend)
 _AUTO_ORDER = ("flash_attn", "torch_varlen", "reference")
 BACKEND_ENV_VAR = "RAP_ATTENTION_BACKEND"
 

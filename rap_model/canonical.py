@@ -25,14 +25,16 @@ M_a^-1 M_i, which is rigid (the scales cancel) and independent of the unknown ca
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Literal, Sequence, get_args
 
 import numpy as np
 import torch
 
+from .config_io import check, check_choices
 from .geometry import invert_transform, make_transform, rotation_from_euler, uniform_rotation
 
-ROTATIONS = ("yaw_tilt", "so3", "none")
+Rotation = Literal["yaw_tilt", "so3", "none"]
+ROTATIONS: tuple[str, ...] = get_args(Rotation)
 
 
 @dataclass(frozen=True)
@@ -40,20 +42,16 @@ class CanonicalConfig:
     """Canonicalization constants; the last three apply in training only."""
 
     scale_margin: float = 1.5  # s = scale_margin * max |coordinate| of the centred anchor
-    rotation: str = "yaw_tilt"  # "yaw_tilt", "so3" (uniform) or "none"
+    rotation: Rotation = "yaw_tilt"  # "so3": uniform
     max_tilt_deg: float = 10.0  # roll and pitch bound for "yaw_tilt"
     scale_jitter: tuple[float, float] = (0.9, 1.1)  # s is multiplied by U(lo, hi)
 
-    def __post_init__(self):
-        if self.rotation not in ROTATIONS:
-            raise ValueError(f"CanonicalConfig.rotation must be one of {ROTATIONS}, got {self.rotation!r}")
-        if not self.scale_margin > 0:
-            raise ValueError(f"CanonicalConfig.scale_margin must be positive, got {self.scale_margin}")
+    def __post_init__(self):  # a ConfigError (a ValueError) naming the field
+        check_choices(self)
+        check(self.scale_margin > 0, "scale_margin", f"must be positive, got {self.scale_margin}")
         lo, hi = self.scale_jitter
-        if not 0 < lo <= hi:
-            raise ValueError(f"CanonicalConfig.scale_jitter must satisfy 0 < lo <= hi, got {self.scale_jitter}")
-        if not 0 <= self.max_tilt_deg <= 90:
-            raise ValueError(f"CanonicalConfig.max_tilt_deg must be in [0, 90], got {self.max_tilt_deg}")
+        check(0 < lo <= hi, "scale_jitter", f"must satisfy 0 < lo <= hi, got {self.scale_jitter}")
+        check(0 <= self.max_tilt_deg <= 90, "max_tilt_deg", f"must be in [0, 90], got {self.max_tilt_deg}")
 
 
 @dataclass

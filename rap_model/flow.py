@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable, Literal, Protocol, get_args
 
 import torch
 
 from .canonical import PackedBatch
 from .geometry import segment_ids, segment_mean
 
-WEIGHTINGS = ("token", "sample")
+Weighting = Literal["token", "sample"]  # see flow_matching_loss
+TimeSamplerName = Literal["u_shaped", "logit_normal", "uniform"]  # the keys of TIME_SAMPLERS
+WEIGHTINGS: tuple[str, ...] = get_args(Weighting)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -79,6 +81,7 @@ TIME_SAMPLERS: dict[str, Callable[..., TimeSampler]] = {
     "logit_normal": LogitNormalTimes,
     "uniform": UniformTimes,
 }
+assert tuple(TIME_SAMPLERS) == get_args(TimeSamplerName)
 
 
 def build_time_sampler(name: str, **options) -> TimeSampler:

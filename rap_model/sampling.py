@@ -19,6 +19,7 @@ from typing import Callable
 import torch
 
 from .canonical import PackedBatch
+from .config_io import check
 from .geometry import apply_segment_transforms, segment_ids, segment_kabsch, segment_mean
 
 # model(x_t, t, cond, features, scales, anchor, cu_views, cu_samples) -> velocity (T, 3)
@@ -31,11 +32,11 @@ class SamplerConfig:
     rigidity_forcing: bool = True
     n_generations: int = 1
 
-    def __post_init__(self):
+    def __post_init__(self):  # a ConfigError (a ValueError) naming the field
         for name in ("steps", "n_generations"):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"SamplerConfig.{name} must be a positive integer, got {value!r}")
+            check(isinstance(value, int) and not isinstance(value, bool) and value >= 1, name,
+                  f"must be a positive integer, got {value!r}")
 
 
 @dataclass

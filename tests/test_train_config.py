@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from train.config import ConfigError, TrainConfig, config_from_dict, dump_config, load_config
+from train.config import TrainConfig, config_from_dict, dump_config, load_config
 from train.distributed import EXIT_FORCED, StopSignals, detect_launch, first_host, requeue_slurm_job
+from train.errors import TrainConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 MANIFEST = ["data.manifests=[{path: some/manifest.parquet}]"]
@@ -62,26 +63,36 @@ def test_file_and_overrides_are_typed_and_round_trip(tmp_path):
     (["loop.max_steps.x=3"], "loop.max_steps"),
     (["device=tpu"], "device"),
     (["validation.steps=[1"], "validation.steps"),
+    (["validation.steps=0"], "validation.steps"),
+    (["loop.on_bad_sample=ignore"], "loop.on_bad_sample"),
+    (["flow.weighting=tokens"], "flow.weighting"),
+    (["model.attention_backend=fast"], "model.attention_backend"),
 ])
 def test_bad_values_give_one_line_naming_the_key(overrides, key):
-    with pytest.raises(ConfigError) as error:
+    with pytest.raises(TrainConfigError) as error:
         load_config(None, MANIFEST + overrides)
     message = str(error.value)
     assert "\n" not in message and f"config key {key}" in message, message
 
 
+def test_a_choice_outside_its_literal_lists_the_choices():
+    with pytest.raises(TrainConfigError) as error:
+        load_config(None, MANIFEST + ["data.oversize=drop"])
+    assert str(error.value) == "config key data.oversize: must be one of crop, skip, got 'drop'"
+
+
 def test_missing_data_section_and_bad_files(tmp_path):
-    with pytest.raises(ConfigError, match="config key data: required"):
+    with pytest.raises(TrainConfigError, match="config key data: required"):
         load_config(None, [])
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(TrainConfigError, match="cannot read"):
         load_config(tmp_path / "missing.yaml")
     (tmp_path / "bad.yaml").write_text("data: [unclosed\n")
-    with pytest.raises(ConfigError, match="not valid YAML"):
+    with pytest.raises(TrainConfigError, match="not valid YAML"):
         load_config(tmp_path / "bad.yaml")
     (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
-    with pytest.raises(ConfigError, match="mapping at the top level"):
+    with pytest.raises(TrainConfigError, match="mapping at the top level"):
         load_config(tmp_path / "list.yaml")
-    with pytest.raises(ConfigError, match="expected key=value"):
+    with pytest.raises(TrainConfigError, match="expected key=value"):
         load_config(None, MANIFEST + ["loop.epochs"])
 
 

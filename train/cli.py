@@ -50,14 +50,14 @@ from pathlib import Path
 from curate.errors import CurationError
 from rap_model.checkpoint import CheckpointError
 
-from .config import ConfigError
+from .errors import TrainConfigError
 from .distributed import EXIT_PREEMPTED, LaunchError
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 4
 EXIT_INTERRUPTED = 130
 _STATUS_EXIT = {"finished": 0, "preempted": EXIT_PREEMPTED, "diverged": EXIT_DIVERGED}
-_BAD_INPUT = (ConfigError, CheckpointError, CurationError, LaunchError, ValueError)
+_BAD_INPUT = (TrainConfigError, CheckpointError, CurationError, LaunchError, ValueError)
 
 
 def train_parser() -> argparse.ArgumentParser:
@@ -176,7 +176,7 @@ def _evaluate(args) -> int:
 
     index = SampleIndex.from_manifests(args.manifest, split=args.split)
     if len(index) == 0:
-        raise ConfigError(f"{', '.join(map(str, args.manifest))}: no {args.split} samples to evaluate")
+        raise TrainConfigError(f"{', '.join(map(str, args.manifest))}: no {args.split} samples to evaluate")
     model = load_checkpoint(args.model)
     check_descriptor(model.config, index.descriptor_name, index.descriptor_dim)
     dist = init_distributed(args.device)

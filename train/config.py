@@ -8,8 +8,8 @@ Sections (dataclasses below, defaults = the paper's setting): `data`, `model`, `
 `data.manifests=[{path: out/manifest.parquet, weight: 1}]`). Relative paths are taken relative to
 the working directory the run starts in.
 
-Every mistake is one `ConfigError` line naming the key: an unknown key, a value of the wrong type,
-a value outside its range.
+Every mistake is one `TrainConfigError` line naming the key: an unknown key, a value of the wrong
+type, a value outside its choices (the `Literal[...]` fields) or its range.
 """
 
 from __future__ import annotations
@@ -21,22 +21,23 @@ from typing import Any
 
 import yaml
 
-from curate.config_io import ConfigError, apply_overrides, build, plain, read_yaml_mapping
+from rap_model.attention import AttentionBackend
 from rap_model.canonical import CanonicalConfig
-from rap_model.flow import WEIGHTINGS, TIME_SAMPLERS, TimeSampler, build_time_sampler
+from rap_model.config_io import apply_overrides, build, check, errors_as, plain, read_yaml_mapping
+from rap_model.flow import TimeSampler, TimeSamplerName, Weighting, build_time_sampler
 from rap_model.model import MODEL_CONFIGS, ModelConfig
 
-from .data import BAD_SAMPLE_POLICIES
-from .planner import OVERSIZE_POLICIES
+from .data import BadSamplePolicy
+from .distributed import Device
+from .errors import TrainConfigError
+from .planner import Oversize
 
-DEVICES = ("auto", "cpu", "cuda")
 # Fields of rap_model's ModelConfig that a config may not override: the data sets the descriptor.
 _DATA_DEFINED_MODEL_FIELDS = ("name", "descriptor_dim", "descriptor_name")
 
 
 def _check(condition: bool, key: str, message: str) -> None:
-    if not condition:
-        raise ConfigError(f"config key {key}: {message}")
+    check(condition, key, message, TrainConfigError)
 
 
 @dataclass
@@ -54,15 +55,13 @@ class ManifestSource:
 class DataConfig:
     manifests: list[ManifestSource] = field(default_factory=list)
     max_tokens: int = 110_000  # per GPU and step (the paper's budget)
-    oversize: str = "crop"  # a sample over max_tokens: "crop" (drop keypoints per view in proportion) or "skip"
+    oversize: Oversize = "crop"  # a sample over max_tokens: "crop" (drop keypoints per view in proportion) or "skip"
     loader_workers: int = 4  # DataLoader worker processes per rank (0: load in the training process)
     verify_checksums: bool = True  # sha256 of each shard the first time a process opens it
 
     def __post_init__(self):
         _check(len(self.manifests) > 0, "manifests", "give at least one {path, weight}")
         _check(self.max_tokens > 0, "max_tokens", f"must be positive, got {self.max_tokens}")
-        _check(self.oversize in OVERSIZE_POLICIES, "oversize", f"must be one of {', '.join(OVERSIZE_POLICIES)}, "
-               f"got {self.oversize!r}")
         _check(self.loader_workers >= 0, "loader_workers", f"must be >= 0, got {self.loader_workers}")
 
 
@@ -71,7 +70,7 @@ class ModelSettings:
     name: str = "rap_10"  # a rap_model.model.MODEL_CONFIGS entry
     overrides: dict[str, Any] = field(default_factory=dict)  # ModelConfig fields, e.g. {depth: 12}
     activation_checkpointing: bool = False
-    attention_backend: str = "auto"
+    attention_backend: AttentionBackend = "auto"  # rap_model.attention
     cuda_bf16: bool = True  # bf16 autocast of the trunk on CUDA (the output head stays fp32)
 
     def __post_init__(self):
@@ -115,16 +114,12 @@ class OptimSettings:
 
 @dataclass
 class FlowConfig:
-    time_sampler: str = "u_shaped"  # u_shaped | logit_normal | uniform (rap_model.flow)
+    time_sampler: TimeSamplerName = "u_shaped"  # rap_model.flow
     u_shaped_a: float = 4.0  # density ~ cosh(a (2t - 1)); only for u_shaped
     t_min: float = 0.01  # times are clamped to [t_min, 1]
-    weighting: str = "token"  # loss average over all tokens ("token", the reference's) or per sample
+    weighting: Weighting = "token"  # loss average over all tokens ("token", the reference's) or per sample
 
     def __post_init__(self):
-        _check(self.time_sampler in TIME_SAMPLERS, "time_sampler",
-               f"must be one of {', '.join(TIME_SAMPLERS)}, got {self.time_sampler!r}")
-        _check(self.weighting in WEIGHTINGS, "weighting",
-               f"must be one of {', '.join(WEIGHTINGS)}, got {self.weighting!r}")
         _check(self.u_shaped_a > 0, "u_shaped_a", f"must be positive, got {self.u_shaped_a}")
         _check(0 <= self.t_min < 1, "t_min", f"must be in [0, 1), got {self.t_min}")
 
@@ -145,7 +140,7 @@ class LoopConfig:
     ckpt_every_steps: int = 1000  # steps between checkpoints (0: only at the end and on preemption)
     keep_last: int = 3  # training checkpoints kept (older ones are deleted)
     max_bad_steps: int = 10  # non-finite losses in a row that stop the run (with a diagnostic checkpoint)
-    on_bad_sample: str = "skip"  # a corrupt sample: "skip" (warn, count) or "fail" (stop the run)
+    on_bad_sample: BadSamplePolicy = "skip"  # a corrupt sample: "skip" (warn, count) or "fail" (stop the run)
     preempt_exit_timeout_s: float = 120.0  # after a stop signal, exit hard if the clean exit takes longer
     requeue_on_sigterm: bool = False  # under SLURM, requeue after SIGTERM too (SIGUSR1 always requeues)
     progress: bool = True  # tqdm bar on rank 0
@@ -158,8 +153,6 @@ class LoopConfig:
             _check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
         _check(self.max_steps is None or self.max_steps >= 1, "max_steps",
                f"must be >= 1 or null, got {self.max_steps}")
-        _check(self.on_bad_sample in BAD_SAMPLE_POLICIES, "on_bad_sample",
-               f"must be one of {', '.join(BAD_SAMPLE_POLICIES)}, got {self.on_bad_sample!r}")
         _check(self.preempt_exit_timeout_s > 0, "preempt_exit_timeout_s",
                f"must be positive, got {self.preempt_exit_timeout_s}")
 
@@ -190,11 +183,10 @@ class TrainConfig:
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     seed: int = 0
     out_dir: str = "runs/default"
-    device: str = "auto"  # auto (CUDA when available) | cpu | cuda
+    device: Device = "auto"  # auto: CUDA when available
 
     def __post_init__(self):
         _check(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
-        _check(self.device in DEVICES, "device", f"must be one of {', '.join(DEVICES)}, got {self.device!r}")
 
     def to_dict(self) -> dict:
         """Plain YAML/JSON-serialisable values (tuples as lists); `config_from_dict` reads it back."""
@@ -203,13 +195,15 @@ class TrainConfig:
 
 def config_from_dict(values: dict) -> TrainConfig:
     """A `TrainConfig` from nested plain values (a parsed YAML file, or `TrainConfig.to_dict()`)."""
-    return build(TrainConfig, values)
+    with errors_as(TrainConfigError):
+        return build(TrainConfig, values)
 
 
 def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConfig:
     """The config of YAML file `path` (None: defaults only) with `overrides` ("a.b=v") applied."""
-    values = read_yaml_mapping(path) if path is not None else {}
-    return config_from_dict(apply_overrides(values, list(overrides)))
+    with errors_as(TrainConfigError):
+        values = read_yaml_mapping(path) if path is not None else {}
+        return config_from_dict(apply_overrides(values, list(overrides)))
 
 
 def dump_config(config: TrainConfig) -> str:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, NamedTuple, Sequence
+from typing import Iterator, Literal, NamedTuple, Sequence, get_args
 
 import numpy as np
 import pyarrow.compute as pc
@@ -38,7 +38,8 @@ from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, c
 
 from .planner import EpochPlan, crop_view_sizes
 
-BAD_SAMPLE_POLICIES = ("skip", "fail")
+BadSamplePolicy = Literal["skip", "fail"]  # a corrupt sample: warn and count it, or stop
+BAD_SAMPLE_POLICIES: tuple[str, ...] = get_args(BadSamplePolicy)
 SPLITS = ("train", "val", None)  # None: every sample
 _MIXTURE_STREAM = 0x4D495854  # per-epoch draws of the mixture
 _AUGMENT_STREAM = 0x41554721  # per-sample crops, rotations and scale jitter

@@ -26,7 +26,7 @@ import subprocess
 import sys
 import threading
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Literal, Mapping
 
 import torch
 import torch.distributed as dist
@@ -34,6 +34,7 @@ import torch.distributed as dist
 EXIT_PREEMPTED = 75  # stopped by a signal after writing a checkpoint (EX_TEMPFAIL: run again to continue)
 EXIT_FORCED = 76  # the forced-exit timer fired: the clean exit hung; resume from the last checkpoint
 
+Device = Literal["auto", "cpu", "cuda"]  # auto: CUDA when available
 STOP_SIGNALS = {signal.SIGTERM: 1, signal.SIGUSR1: 2}  # signal -> code; the highest one received counts
 STOP_SIGNAL_NAMES = {0: None, 1: "SIGTERM", 2: "SIGUSR1"}
 
@@ -158,7 +159,7 @@ class Distributed:
             dist.destroy_process_group()
 
 
-def init_distributed(device: str = "auto", environ: Mapping[str, str] = os.environ,
+def init_distributed(device: Device = "auto", environ: Mapping[str, str] = os.environ,
                      timeout: datetime.timedelta = datetime.timedelta(minutes=30)) -> Distributed:
     """Join the process group of this launch (none for a single process) on `device` (auto|cpu|cuda)."""
     launch = detect_launch(environ)

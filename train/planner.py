@@ -33,11 +33,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import numpy as np
 
-OVERSIZE_POLICIES = ("crop", "skip")
+Oversize = Literal["crop", "skip"]  # what happens to a sample over max_tokens
+OVERSIZE_POLICIES: tuple[str, ...] = get_args(Oversize)
 _PLAN_STREAM = 0x504C414E  # seeds the epoch shuffle apart from the other streams drawn from the same seed
 
 

@@ -1,28 +1,63 @@
 """Typed configs from YAML files and `key=value` overrides, for curate and train alike.
 
-A config is a tree of dataclasses with typed fields (bool, int, float, str, lists, tuples, mappings,
-optional values, nested dataclasses). `build(cls, values)` makes one from nested plain values, taking
-the defaults for missing keys and checking every key and type; `read_yaml_mapping` reads a file,
-`apply_overrides` sets `a.b.c=value` overrides (values parsed as YAML) and `deep_merge` layers mappings.
-Every mistake is one `ConfigError` line naming the key (`config key search.d_max: expected a number,
-got str 'far'`) or the file.
+A config is a tree of dataclasses with typed fields (bool, int, float, str, `Literal[...]` choices,
+lists, tuples, mappings, optional values, nested dataclasses). `build(cls, values)` makes one from
+nested plain values, taking the defaults for missing keys and checking every key and type;
+`read_yaml_mapping` reads a file, `apply_overrides` sets `a.b.c=value` overrides (values parsed as
+YAML) and `deep_merge` layers mappings. Every mistake is one `ConfigError` line naming the key
+(`config key search.d_max: expected a number, got str 'far'`, `config key data.oversize: must be one
+of crop, skip, got 'drop'`) or the file.
+
+A component's dataclass validates its own values in `__post_init__` with `check(condition, field,
+message, error)`; `build` prefixes the section's path to the field (`config key optim.matrix_lr: ...`)
+and keeps the error's class. Each package has its own subclass of `ConfigError` (curate's
+`CurateConfigError` is also a `CurationError`, train's `TrainConfigError`); `errors_as(cls)` turns
+the others into it at the package's boundary. This module imports nothing of the project, and yaml
+only when it parses text.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import types
 import typing
 from pathlib import Path
-from typing import Any
-
-import yaml
-
-from .errors import CurationError
+from typing import Any, Literal
 
 
-class ConfigError(CurationError, ValueError):
+class ConfigError(ValueError):
     """A configuration file, override or value that cannot be used; the message names the key."""
+
+
+def check(condition: bool, key: str, message: str, error: type[ConfigError] = ConfigError) -> None:
+    """Raise `error("config key KEY: MESSAGE")` unless `condition` (a dataclass's `__post_init__`
+    check of its field KEY; `build` puts the section's path in front)."""
+    if not condition:
+        raise error(f"config key {key}: {message}")
+
+
+def check_choices(instance, error: type[ConfigError] = ConfigError) -> None:
+    """Check that every `Literal[...]` field of dataclass `instance` holds one of its choices.
+
+    `build` checks values as it reads them; this covers instances made in code (call it from
+    `__post_init__`)."""
+    for name, choices, optional in _literal_fields(type(instance)):
+        value = getattr(instance, name)
+        if not (optional and value is None) and not _is_choice(value, choices):
+            raise error(f"config key {name}: {_not_a_choice(choices, value)}")
+
+
+@contextlib.contextmanager
+def errors_as(error: type[ConfigError]):
+    """Inside, a `ConfigError` that is not an `error` is raised again as one, with the same message."""
+    try:
+        yield
+    except ConfigError as raised:
+        if isinstance(raised, error):
+            raise
+        raise error(str(raised)) from None
 
 
 def plain(value):
@@ -54,10 +89,10 @@ def build(cls, values, path: str = ""):
         raise ConfigError(f"config key {_join(path, missing[0])}: required")
     try:
         return cls(**kwargs)
-    except ConfigError as error:  # raised by _check with the field's own name: prefix the section
+    except ConfigError as error:  # raised by `check` with the field's own name: prefix the section
         message = str(error).removeprefix("config key ")
-        raise ConfigError(f"config key {_join(path, message)}") from None
-    except ValueError as error:  # a rap_model dataclass's own validation
+        raise type(error)(f"config key {_join(path, message)}") from None
+    except ValueError as error:  # a dataclass's own validation that names no key
         raise ConfigError(f"config key {path or '<root>'}: {error}") from None
 
 
@@ -69,6 +104,10 @@ def _convert(hint, value, path: str):
             return None
         (inner,) = [a for a in args if a is not type(None)]
         return _convert(inner, value, path)
+    if origin is Literal:
+        if not _is_choice(value, args):
+            raise ConfigError(f"config key {path}: {_not_a_choice(args, value)}")
+        return value
     if dataclasses.is_dataclass(hint):
         return build(hint, value, path)
     if origin is list:
@@ -104,6 +143,29 @@ def _convert(hint, value, path: str):
     raise TypeError(f"config key {path}: unsupported field type {hint!r}")  # a bug in the dataclasses above
 
 
+def _is_choice(value, choices: tuple) -> bool:
+    # By type as well: YAML's `1` is no `true`, and `True == 1` in Python.
+    return any(type(value) is type(choice) and value == choice for choice in choices)
+
+
+def _not_a_choice(choices: tuple, value) -> str:
+    return f"must be one of {', '.join(map(str, choices))}, got {value!r}"
+
+
+@functools.cache
+def _literal_fields(cls) -> tuple[tuple[str, tuple, bool], ...]:
+    """(name, choices, None allowed) of the `Literal[...]` and `Literal[...] | None` fields of `cls`."""
+    found = []
+    for name, hint in typing.get_type_hints(cls).items():
+        args = typing.get_args(hint)
+        optional = typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args
+        if optional:
+            (hint,) = [a for a in args if a is not type(None)]
+        if typing.get_origin(hint) is Literal:
+            found.append((name, typing.get_args(hint), optional))
+    return tuple(found)
+
+
 def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
@@ -124,6 +186,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     parts = key.strip().split(".")
     if any(not part for part in parts):
         raise ConfigError(f"override {text!r}: empty part in the key {key!r}")
+    import yaml
+
     try:
         value = yaml.safe_load(raw) if raw.strip() else None
     except yaml.YAMLError as error:
@@ -158,6 +222,8 @@ def read_yaml_mapping(path: str | Path) -> dict:
         text = path.read_text()
     except OSError as error:
         raise ConfigError(f"config file {path}: cannot read it ({error.strerror})") from None
+    import yaml
+
     try:
         values = yaml.safe_load(text)
     except yaml.YAMLError as error:
