@@ -2,7 +2,8 @@
 
 The path is x_t = (1 - t) x0 + t x1 with x0 the canonical registered points and x1 ~ N(0, I), so the
 velocity the model learns is x1 - x0, and t = 1 is pure noise. One t is drawn per sample and shared
-by its tokens.
+by its tokens. `FlowConfig` (the `flow` section of the training config) picks the time sampler and
+the loss weighting.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Callable, Literal, Protocol, get_args
 import torch
 
 from .canonical import PackedBatch
+from .config_io import check, check_choices
 from .geometry import segment_ids, segment_mean
 
 Weighting = Literal["token", "sample"]  # see flow_matching_loss
@@ -95,6 +97,27 @@ def build_time_sampler(name: str, **options) -> TimeSampler:
     if not 0.0 <= sampler.t_min < 1.0:
         raise ValueError(f"time sampler {name!r}: t_min must be in [0, 1), got {sampler.t_min}")
     return sampler
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """The training objective: how times are drawn and how the loss averages."""
+
+    time_sampler: TimeSamplerName = "u_shaped"
+    u_shaped_a: float = 4.0  # density ~ cosh(a (2t - 1)); only for u_shaped
+    t_min: float = 0.01  # times are clamped to [t_min, 1]
+    weighting: Weighting = "token"  # loss average over all tokens ("token", the reference's) or per sample
+
+    def __post_init__(self):  # a ConfigError (a ValueError) naming the field
+        check_choices(self)
+        check(self.u_shaped_a > 0, "u_shaped_a", f"must be positive, got {self.u_shaped_a}")
+        check(0 <= self.t_min < 1, "t_min", f"must be in [0, 1), got {self.t_min}")
+
+    def build_sampler(self) -> TimeSampler:
+        options = {"t_min": self.t_min}
+        if self.time_sampler == "u_shaped":
+            options["a"] = self.u_shaped_a
+        return build_time_sampler(self.time_sampler, **options)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -169,10 +169,9 @@ def _evaluate(args) -> int:
     from rap_model.checkpoint import check_descriptor, load_checkpoint
     from rap_model.flow import build_time_sampler
 
-    from .config import ValidationConfig
     from .data import ManifestDataset, SampleIndex
     from .distributed import init_distributed
-    from .validate import validate
+    from .validate import ValidationConfig, validate
 
     index = SampleIndex.from_manifests(args.manifest, split=args.split)
     if len(index) == 0:

@@ -1,5 +1,7 @@
 """Training data: curated manifests -> per-epoch mixtures -> canonical samples -> packed batches.
 
+- `DataConfig`: the `data` section of the training config: the manifests and their weights, how
+  they are loaded, and the planner's batching (it extends `train.planner.PlannerConfig`).
 - `SampleIndex`: the small per-sample numbers of one or more manifests (key, source manifest,
   shard, tokens, views, sum of squared view tokens), for the planner and the mixture. It refuses
   manifests whose descriptors differ (a model takes one descriptor) and exposes the descriptor
@@ -22,7 +24,7 @@
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Literal, NamedTuple, Sequence, get_args
 
@@ -35,8 +37,8 @@ from curate.manifest import manifest_path, read_tables
 from curate.reader import SampleReader
 from curate.sample_format import ArchiveError, Sample, decode_sample
 from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, pack_samples
-
-from .planner import EpochPlan, crop_view_sizes
+from .errors import check
+from .planner import EpochPlan, PlannerConfig, crop_view_sizes
 
 BadSamplePolicy = Literal["skip", "fail"]  # a corrupt sample: warn and count it, or stop
 BAD_SAMPLE_POLICIES: tuple[str, ...] = get_args(BadSamplePolicy)
@@ -49,6 +51,35 @@ _INDEX_COLUMNS = ["key", "shard", "split", "dataset", "n_views", "n_tokens", "su
 
 class BadSampleWarning(UserWarning):
     """A sample was skipped because its shard or its own data is corrupt."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Config
+
+
+@dataclass(frozen=True)
+class ManifestSource:
+    """One curated dataset: its manifest (file or folder) and its weight in the mixture."""
+
+    path: str
+    weight: float = 1.0
+
+    def __post_init__(self):
+        check(self.weight > 0, "weight", f"must be positive, got {self.weight}")
+
+
+@dataclass(frozen=True)
+class DataConfig(PlannerConfig):
+    """The planner's max_tokens, oversize and lookahead, plus the data's sources and loading."""
+
+    manifests: list[ManifestSource] = field(default_factory=list)
+    loader_workers: int = 4  # DataLoader worker processes per rank (0: load in the training process)
+    verify_checksums: bool = True  # sha256 of each shard the first time a process opens it
+
+    def __post_init__(self):
+        super().__post_init__()
+        check(len(self.manifests) > 0, "manifests", "give at least one {path, weight}")
+        check(self.loader_workers >= 0, "loader_workers", f"must be >= 0, got {self.loader_workers}")
 
 
 # --------------------------------------------------------------------------------------------------

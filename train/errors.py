@@ -11,6 +11,7 @@ The others a run may end with are `rap_model.checkpoint.CheckpointError` (checkp
 `train.distributed.LaunchError` (the launcher's environment).
 """
 
+from rap_model import config_io
 from rap_model.config_io import ConfigError
 
 
@@ -20,3 +21,9 @@ class TrainConfigError(ConfigError):
 
 class TrainDataError(ValueError):
     """The curated data cannot train this config (one line naming the manifests)."""
+
+
+def check(condition: bool, key: str, message: str) -> None:
+    """A config section's `__post_init__` check of its field `key`: a TrainConfigError unless `condition`
+    (`rap_model.config_io.build` puts the section's path in front of the key)."""
+    config_io.check(condition, key, message, TrainConfigError)

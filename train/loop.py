@@ -68,7 +68,7 @@ from .checkpoint import (checkpoint_dir, checkpoint_path, list_checkpoints, load
 from .config import TrainConfig, dump_config
 from .data import DatasetMixture, ManifestDataset, PlanBatchSampler, SampleIndex, build_loader
 from .distributed import Distributed, StopSignals, init_distributed, requeue_slurm_job
-from .planner import CostModel, EpochPlan, PlannerConfig, TokenBudgetPlanner
+from .planner import CostModel, EpochPlan, TokenBudgetPlanner
 from .validate import validate
 
 STATUSES = ("finished", "preempted", "diverged")
@@ -173,7 +173,7 @@ class Trainer:
         self.planner = TokenBudgetPlanner(
             self.index.tokens, self.index.sum_sq_view_tokens, self.index.n_views,
             world_size=dist.world_size * loop.micro_batches,
-            config=PlannerConfig(max_tokens=config.data.max_tokens, oversize=config.data.oversize),
+            config=config.data,
             cost_model=CostModel.for_width(self.model.config.dim), seed=config.seed)
         workers = math.ceil(config.data.loader_workers / loop.micro_batches)
         self.samplers = [PlanBatchSampler(v) for v in self.virtual_ranks]
@@ -181,9 +181,7 @@ class Trainer:
                         for s in self.samplers]
 
         o = config.optim
-        self.optimizers = optim_lib.build_optimizer(self.model, optim_lib.OptimConfig(
-            matrix_lr=o.matrix_lr, vector_lr=o.vector_lr, weight_decay=o.weight_decay, momentum=o.muon_momentum,
-            adam_betas=o.adamw_betas))
+        self.optimizers = optim_lib.build_optimizer(self.model, o)
         self.schedule = optim_lib.LRSchedule(self.optimizers, steps_per_epoch=self._plan(0).n_steps,
                                              milestones_epochs=tuple(o.milestones_epochs),
                                              warmup_steps=o.warmup_steps, gamma=o.lr_decay)

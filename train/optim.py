@@ -15,6 +15,9 @@ Learning rates (paper main text): 2e-3 matrix, 2e-4 vector; halved at the start 
 epoch (the supplement's 200, 240, 280, 320, 360, 400, 500), counted in optimizer steps from
 steps_per_epoch, after an optional linear warm-up. Each param group keeps its `base_lr`, so the
 optimizers' state dicts plus the schedule's step restore the exact lr.
+
+`OptimConfig` is the `optim` section of the training config: the optimizers', the schedule's, the
+gradient clipping's and the EMA's settings.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from rap_model.layers import MultiHeadRMSNorm
 
+from .errors import check
+
 GROUPS = ("muon", "adamw_matrix", "adamw_vector")
 PAPER_MILESTONES = (200, 240, 280, 320, 360, 400, 500)
 _VECTOR_MODULES = (nn.LayerNorm, MultiHeadRMSNorm, nn.Embedding)
@@ -34,21 +39,36 @@ _VECTOR_MODULES = (nn.LayerNorm, MultiHeadRMSNorm, nn.Embedding)
 
 @dataclass(frozen=True)
 class OptimConfig:
-    matrix_lr: float = 2e-3  # Muon
-    vector_lr: float = 2e-4  # AdamW
-    weight_decay: float = 0.0  # decoupled; Muon and AdamW matrices only (the paper gives none)
-    momentum: float = 0.95  # Muon (torch default, Keller Jordan's)
-    nesterov: bool = True
-    ns_steps: int = 5  # Newton-Schulz iterations
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    adam_eps: float = 1e-8
+    matrix_lr: float = 2e-3  # Muon, hidden 2-D weights (the paper's main text; its supplement says 5e-3)
+    vector_lr: float = 2e-4  # AdamW, biases, norm gains, embeddings, input projection, output head
+    weight_decay: float = 0.0  # decoupled; Muon and AdamW matrices only (the paper states none)
+    muon_momentum: float = 0.95  # torch's default, Keller Jordan's
+    muon_nesterov: bool = True
+    muon_ns_steps: int = 5  # Newton-Schulz iterations
+    adamw_betas: tuple[float, float] = (0.9, 0.999)
+    adamw_eps: float = 1e-8
+    milestones_epochs: list[int] = field(default_factory=lambda: list(PAPER_MILESTONES))
+    lr_decay: float = 0.5  # learning rates are multiplied by this at each milestone epoch (halved)
+    warmup_steps: int = 0  # linear warm-up from 0
+    grad_clip: float = 0.5  # max global gradient norm (the reference's); 0 disables clipping
+    ema_decay: float | None = None  # EMA of the weights (e.g. 0.999); exported by default when set
 
     def __post_init__(self):
-        for name in ("matrix_lr", "vector_lr"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"OptimConfig.{name} must be positive, got {getattr(self, name)}")
-        if not self.weight_decay >= 0:
-            raise ValueError(f"OptimConfig.weight_decay must be >= 0, got {self.weight_decay}")
+        for key in ("matrix_lr", "vector_lr"):
+            check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+        check(self.weight_decay >= 0, "weight_decay", f"must be >= 0, got {self.weight_decay}")
+        check(0 <= self.muon_momentum < 1, "muon_momentum", f"must be in [0, 1), got {self.muon_momentum}")
+        check(self.muon_ns_steps >= 1, "muon_ns_steps", f"must be >= 1, got {self.muon_ns_steps}")
+        check(all(0 <= b < 1 for b in self.adamw_betas), "adamw_betas", f"must be in [0, 1), got {self.adamw_betas}")
+        check(self.adamw_eps > 0, "adamw_eps", f"must be positive, got {self.adamw_eps}")
+        check(all(e > 0 for e in self.milestones_epochs), "milestones_epochs", "epochs must be positive")
+        check(list(self.milestones_epochs) == sorted(set(self.milestones_epochs)), "milestones_epochs",
+              f"must increase strictly, got {self.milestones_epochs}")
+        check(0 < self.lr_decay <= 1, "lr_decay", f"must be in (0, 1], got {self.lr_decay}")
+        check(self.warmup_steps >= 0, "warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        check(self.grad_clip >= 0, "grad_clip", f"must be >= 0, got {self.grad_clip}")
+        check(self.ema_decay is None or 0 < self.ema_decay < 1, "ema_decay",
+              f"must be in (0, 1) or null, got {self.ema_decay}")
 
 
 @dataclass
@@ -143,9 +163,9 @@ def build_optimizer(model: nn.Module, config: OptimConfig = OptimConfig()) -> Op
         [{"params": params("muon"), "name": "muon", "lr": config.matrix_lr, "base_lr": config.matrix_lr}],
         lr=config.matrix_lr,
         weight_decay=config.weight_decay,
-        momentum=config.momentum,
-        nesterov=config.nesterov,
-        ns_steps=config.ns_steps,
+        momentum=config.muon_momentum,
+        nesterov=config.muon_nesterov,
+        ns_steps=config.muon_ns_steps,
         adjust_lr_fn="original",
     )
     adamw_groups = [
@@ -155,7 +175,7 @@ def build_optimizer(model: nn.Module, config: OptimConfig = OptimConfig()) -> Op
     for group in adamw_groups:
         group.update(lr=config.vector_lr, base_lr=config.vector_lr)
     adamw = torch.optim.AdamW([g for g in adamw_groups if g["params"]], lr=config.vector_lr,
-                              betas=config.adam_betas, eps=config.adam_eps)
+                              betas=config.adamw_betas, eps=config.adamw_eps)
     return Optimizers(muon, adamw, groups)
 
 

@@ -33,12 +33,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal, NamedTuple, get_args
+from typing import Literal, NamedTuple
 
 import numpy as np
 
+from rap_model.config_io import check_choices
+
+from .errors import TrainConfigError, check
+
 Oversize = Literal["crop", "skip"]  # what happens to a sample over max_tokens
-OVERSIZE_POLICIES: tuple[str, ...] = get_args(Oversize)
 _PLAN_STREAM = 0x504C414E  # seeds the epoch shuffle apart from the other streams drawn from the same seed
 
 
@@ -68,17 +71,17 @@ def estimated_cost(tokens: np.ndarray, sum_sq_view_tokens: np.ndarray, cost_mode
 
 @dataclass(frozen=True)
 class PlannerConfig:
+    """The planner's settings; the `data` section of the training config (train.data.DataConfig) extends it."""
+
     max_tokens: int = 110_000  # per GPU and step (the paper's budget)
-    oversize: str = "crop"  # a sample over max_tokens: "crop" it to max_tokens or "skip" it
+    oversize: Oversize = "crop"  # a sample over max_tokens: "crop" (drop keypoints per view in proportion) or "skip"
     lookahead: float = 8.0  # window of samples ranked together, in steps' worth of tokens
 
     def __post_init__(self):
-        if not isinstance(self.max_tokens, int) or self.max_tokens <= 0:
-            raise ValueError(f"PlannerConfig.max_tokens must be a positive integer, got {self.max_tokens!r}")
-        if self.oversize not in OVERSIZE_POLICIES:
-            raise ValueError(f"PlannerConfig.oversize must be one of {OVERSIZE_POLICIES}, got {self.oversize!r}")
-        if not self.lookahead >= 1.0:
-            raise ValueError(f"PlannerConfig.lookahead must be at least 1 (step's worth), got {self.lookahead!r}")
+        check_choices(self, TrainConfigError)
+        check(isinstance(self.max_tokens, int) and not isinstance(self.max_tokens, bool) and self.max_tokens > 0,
+              "max_tokens", f"must be a positive integer, got {self.max_tokens!r}")
+        check(self.lookahead >= 1.0, "lookahead", f"must be at least 1 (step's worth), got {self.lookahead!r}")
 
 
 class PlanItem(NamedTuple):

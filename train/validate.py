@@ -14,6 +14,9 @@ on the number of ranks and are comparable between validations of one run.
   ground-truth registered keypoint cloud's longest bounding-box axis (the paper's thresholds), a
   sample's graph succeeds when all its edges do. Edge success is pooled over all edges; RE and TE
   are given as mean and median over edges, TE in the data's metric unit.
+
+`ValidationConfig` (the `validation` section of the training config) is the sampler's
+`rap_model.sampling.SamplerConfig` plus how many samples each part measures.
 """
 
 from __future__ import annotations
@@ -31,10 +34,24 @@ from rap_model.flow import TimeSampler, flow_matching_step
 from rap_model.metrics import DEFAULT_THRESHOLDS, bbox_longest_axis, registered_cloud, relative_pose_errors, valid_edges
 from rap_model.sampling import SamplerConfig, sample_flow
 
-from .config import ValidationConfig
 from .distributed import Distributed
+from .errors import check
 
 _VALIDATION_STREAM = 0x56414C  # keeps validation noise apart from the training streams of the same seed
+
+
+@dataclass(frozen=True)
+class ValidationConfig(SamplerConfig):
+    """The sampler's steps, rigidity_forcing and n_generations (Euler steps; generations per sample, the
+    most rigid kept), plus the number of samples validated."""
+
+    loss_samples: int = 512  # validation samples whose loss is measured (the first ones of the split's fixed order)
+    sampling_samples: int = 32  # of those, samples registered by the rigidity-forcing sampler and scored
+
+    def __post_init__(self):
+        super().__post_init__()
+        for key in ("loss_samples", "sampling_samples"):
+            check(getattr(self, key) >= 0, key, f"must be >= 0, got {getattr(self, key)}")
 
 
 @dataclass
@@ -89,8 +106,6 @@ def validate(
     """
     if len(ids) != len(tokens):
         raise ValueError(f"validate: {len(ids)} sample ids but {len(tokens)} token counts")
-    sampler = SamplerConfig(steps=config.steps, rigidity_forcing=config.rigidity_forcing,
-                            n_generations=config.n_generations)
     loss_batches = _pack(ids[:config.loss_samples], tokens[:config.loss_samples], max_tokens)
     sampling_batches = _pack(ids[:config.sampling_samples], tokens[:config.sampling_samples], max_tokens)
     token_sum = sample_sum = n_tokens = n_samples = bad = 0.0
@@ -112,7 +127,7 @@ def validate(
                 bad += skipped
                 if packed is None:
                     continue
-                result = sample_flow(model, packed, sampler, generator)
+                result = sample_flow(model, packed, config, generator)
                 rotations = result.rotations.double().cpu().numpy()
                 translations = result.translations.double().cpu().numpy()
                 view_offsets = packed.cu_sample_views.tolist()
