@@ -11,7 +11,7 @@
 # Stop and requeue. --signal=B:USR1@120 sends SIGUSR1 to this batch shell 120 s before the time limit;
 # the trap below forwards it (and SIGTERM) to srun, which relays it to every task on every node. The
 # ranks agree at the next step boundary, rank 0 writes a checkpoint and, after SIGUSR1, runs `scontrol
-# requeue $SLURM_JOB_ID` (train/loop.py); all exit with 75. The requeued job runs this script again
+# requeue $SLURM_JOB_ID` (train/trainer.py); all exit with 75. The requeued job runs this script again
 # and `--resume auto` continues from the newest valid checkpoint in the run's out_dir. The batch shell
 # is the one signalled (B:) so that both ways of sending the warning by hand work:
 #   scancel --signal=USR1 --batch JOB   this shell forwards it: checkpoint, requeue

@@ -334,7 +334,8 @@ def train_steps_logged(metrics: Path) -> int:
 
 def test_train_preempted_with_usr1_requeues_and_resumes_to_the_uninterrupted_loss(slurm, curated, tmp_path):
     from train.checkpoint import checkpoint_dir, list_checkpoints
-    from train.loop import loss_curves, read_metrics
+    from train.plots import loss_curves
+    from train.runlog import read_metrics
 
     def submit(name: str) -> str:
         return slurm.sbatch(

@@ -12,11 +12,10 @@ import torch
 
 from rap_model.checkpoint import CheckpointError, load_checkpoint
 from rap_model.model import build_model
-from train.checkpoint import (checkpoint_path, latest_valid_state, list_checkpoints, load_state, new_state,
-                              prune_checkpoints, resolve_resume, rng_state, save_state, set_rng_state)
+from train.checkpoint import (Counters, Position, checkpoint_path, latest_valid_state, list_checkpoints, load_state,
+                              new_state, prune_checkpoints, resolve_resume, rng_state, save_state, set_rng_state)
 from train.cli import export_checkpoint, export_main
 from train.config import load_config
-from train.loop import Counters, Position
 from train.optim import EMA, LRSchedule, OptimConfig, build_optimizer
 
 

@@ -17,7 +17,9 @@ import torch
 
 from train.checkpoint import latest_valid_state, list_checkpoints
 from train.config import load_config
-from train.loop import loss_curves, read_metrics, train
+from train.loop import train
+from train.plots import loss_curves
+from train.runlog import read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"

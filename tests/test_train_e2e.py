@@ -14,7 +14,7 @@ from curate.reader import SampleReader
 from rap_model.checkpoint import load_checkpoint
 from rap_model.registration import register, register_keypoints
 from train.cli import export_main, train_main
-from train.loop import read_metrics
+from train.runlog import read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -17,12 +17,15 @@ import torch
 
 from curate.manifest import read_manifest
 from rap_model.checkpoint import CheckpointError
-from train import loop as loop_module
+from train import trainer as trainer_module
 from train.checkpoint import checkpoint_path, latest_valid_state, list_checkpoints, load_state, save_state
 from train.cli import train_main
 from train.config import load_config
 from train.data import BadSampleWarning
-from train.loop import Trainer, loss_curves, read_metrics, train
+from train.loop import train
+from train.plots import loss_curves
+from train.runlog import read_metrics
+from train.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
@@ -174,7 +177,7 @@ def test_truncated_newest_checkpoint_is_passed_over(curated, reference, tmp_path
 def poison_losses(monkeypatch, bad_calls: set[int]) -> None:
     """Make the training loss NaN on the given calls (0-based; one call per step here)."""
     calls = []
-    original = loop_module.flow_matching_step
+    original = trainer_module.flow_matching_step
 
     def flow_matching_step(*args, **kwargs):
         out = original(*args, **kwargs)
@@ -183,7 +186,7 @@ def poison_losses(monkeypatch, bad_calls: set[int]) -> None:
         calls.append(1)
         return out
 
-    monkeypatch.setattr(loop_module, "flow_matching_step", flow_matching_step)
+    monkeypatch.setattr(trainer_module, "flow_matching_step", flow_matching_step)
 
 
 def test_a_nan_loss_skips_the_update_and_is_counted(curated, reference, tmp_path, monkeypatch):

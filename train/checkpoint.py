@@ -9,7 +9,9 @@ software version, the planner position, the model config and weights, the optimi
 every rank's RNG states (python, numpy, torch, CUDA), the config and the data's descriptor. A file
 is written under a temporary name, fsynced and renamed, so a crash leaves either the old set or a
 complete new file; a file that is truncated anyway (a full disk, a copy cut short) fails to load and
-`latest_valid_state` passes over it to the next newest.
+`latest_valid_state` passes over it to the next newest. `Position` and `Counters` are the run's
+position and counters as a checkpoint holds them; `check_resumable` refuses a checkpoint of other
+data or another plan.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import os
 import random
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +35,25 @@ REQUIRED_KEYS = ("format", "format_version", "software_version", "kind", "positi
                  "optimizers", "schedule", "ema", "counters", "rng", "config", "data")
 KINDS = ("regular", "diagnostic")
 _NAME = re.compile(r"^(diagnostic_)?step_(\d{9})\.pt$")
+
+
+@dataclass
+class Position:
+    """Where the run is: the next step to run."""
+
+    epoch: int = 0
+    step_in_epoch: int = 0
+    global_step: int = 0
+
+
+@dataclass
+class Counters:
+    bad_steps: int = 0  # non-finite loss or gradient, update skipped
+    consecutive_bad_steps: int = 0
+    bad_samples: int = 0  # corrupt samples skipped by the data layer
+    empty_steps: int = 0  # skipped because some batch had no readable sample
+    tokens: int = 0  # trained on, all ranks
+    samples: int = 0
 
 
 def checkpoint_dir(out_dir: str | os.PathLike) -> Path:
@@ -94,6 +116,22 @@ def load_state(path: str | os.PathLike) -> dict:
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks {', '.join(missing)}")
     return state
+
+
+def check_resumable(path: str | os.PathLike, saved: dict, current: dict, world_size: int, micro_batches: int) -> None:
+    """CheckpointError unless the checkpoint's data identity `saved` (its "data" entry) matches this run's
+    `current`: the same descriptor, and a plan over as many virtual ranks (world_size x micro_batches)."""
+    descriptor = ("descriptor_name", "descriptor_dim", "descriptor_id")
+    if [saved[k] for k in descriptor] != [current[k] for k in descriptor]:
+        raise CheckpointError(f"{path}: trained on descriptor {saved['descriptor_name']!r} "
+                              f"({saved['descriptor_dim']}-d, id {saved['descriptor_id']}) but the data has "
+                              f"{current['descriptor_name']!r} ({current['descriptor_dim']}-d, id "
+                              f"{current['descriptor_id']}); refusing to resume")
+    if saved["virtual_world_size"] != current["virtual_world_size"]:
+        raise CheckpointError(
+            f"{path}: planned for {saved['virtual_world_size']} ranks x micro-batches, this run has "
+            f"{world_size} x {micro_batches}; set loop.micro_batches so that the product is "
+            f"{saved['virtual_world_size']} to continue the same plan")
 
 
 def list_checkpoints(directory: str | os.PathLike, kind: str = "regular") -> list[Path]:

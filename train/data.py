@@ -19,6 +19,10 @@
 - `PlanBatchSampler` + `build_loader`: one rank's batches of an `EpochPlan` from a start step,
   through a DataLoader whose workers persist across epochs (each verifies a shard once per run);
   `collate_samples` packs them into a `LoaderBatch` (the PackedBatch plus what was skipped).
+
+(Over 350 lines on purpose: the stages share the sample identity (LoadRequest, the seeded streams)
+and this is the one module of train that reads curate's archive; it is split once curate's archive
+modules have settled in curate/archive/.)
 """
 
 from __future__ import annotations
