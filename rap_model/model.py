@@ -99,15 +99,19 @@ def build_model(name: str, **overrides) -> "RAPModel":
 
     Overriding `dim` without `ff_hidden` keeps the 4 * dim feed-forward width.
     """
+    return RAPModel(build_model_config(name, **overrides))
+
+
+def build_model_config(name: str, **overrides) -> ModelConfig:
+    """The config `build_model` builds (ValueError for an unknown name, field or value)."""
     if name not in MODEL_CONFIGS:
         raise ValueError(f"unknown model config {name!r}; available: {', '.join(MODEL_CONFIGS)}")
     if "dim" in overrides and "ff_hidden" not in overrides:
         overrides["ff_hidden"] = 4 * overrides["dim"]
     try:
-        config = dataclasses.replace(MODEL_CONFIGS[name], **overrides)
+        return dataclasses.replace(MODEL_CONFIGS[name], **overrides)
     except TypeError as error:
         raise ValueError(f"bad override for model config {name!r}: {error}") from None
-    return RAPModel(config)
 
 
 @dataclass(frozen=True)

@@ -288,3 +288,15 @@ def test_bad_config_values_are_named(synthetic, tmp_path, capsys):
     assert "c.yaml" in err
     err = run_failing(capsys, "--dataset", "nosuch", "--root", synthetic, "--out", tmp_path / "o")
     assert "nosuch" in err
+
+
+def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
+    """curate exits 2 on CurationError only (bad input); any other exception is a bug and propagates."""
+    from curate import cli as curate_cli
+
+    def boom(argv):
+        raise ValueError("boom")
+
+    monkeypatch.setattr(curate_cli, "run_curate", boom)
+    with pytest.raises(ValueError, match="boom"):
+        curate("--dataset", "synthetic", "--root", tmp_path, "--out", tmp_path / "o")

@@ -266,3 +266,43 @@ def test_config_errors_are_one_line_naming_the_key(curated, tmp_path, capsys):
     assert "cannot read" in capsys.readouterr().err
     assert train_main(["--config", str(TINY), *overrides(tmp_path / "nowhere", tmp_path)]) == 2
     assert "nowhere" in capsys.readouterr().err
+    # a backend that cannot run on this CPU, refused before the first step
+    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "b"), "model.attention_backend=torch_varlen"]) == 2
+    assert capsys.readouterr().err.startswith("rap-train: error: config key model.attention_backend: attention backend "
+                                              "'torch_varlen' cannot run here")
+    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "m"), "model.overrides={depth: 0}"]) == 2
+    assert "config key model.overrides: ModelConfig 'tiny': depth must be a positive integer" in capsys.readouterr().err
+
+
+def test_data_that_cannot_train_and_checkpoints_that_do_not_fit_exit_2(curated, reference, tmp_path, capsys):
+    # weight 0.01 of 7 samples draws none
+    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "w"),
+                       f"data.manifests=[{{path: {curated}, weight: 0.01}}]"]) == 2
+    assert capsys.readouterr().err == "rap-train: error: DatasetMixture: the weights draw no samples\n"
+    resume = str(checkpoint_path(reference / "checkpoints", STEPS))
+    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "e"), "optim.ema_decay=0.5",
+                       "--resume", resume]) == 2
+    error = capsys.readouterr().err
+    assert "the saved average has decay 0.9, this run 0.5" in error and error.count("\n") == 1
+
+
+def test_a_bug_in_the_training_path_keeps_its_traceback(curated, tmp_path, monkeypatch):
+    """Only the project's bad-input errors exit 2 with one line: a ValueError or KeyError of a bug propagates,
+    so the process prints its traceback and exits 1."""
+    def boom(*args, **kwargs):
+        raise ValueError("boom")
+
+    monkeypatch.setattr(trainer_module, "flow_matching_step", boom)
+    with pytest.raises(ValueError, match="boom"):
+        train_main(["--config", str(TINY), *overrides(curated, tmp_path / "in-process")])
+    argv = ["--config", str(TINY), *overrides(curated, tmp_path / "process")]
+    code = ("import sys, train.trainer\n"
+            "def boom(*args, **kwargs):\n"
+            "    raise KeyError('boom')\n"
+            "train.trainer.flow_matching_step = boom\n"
+            "from train.cli import train_main\n"
+            f"sys.exit(train_main({argv!r}))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stderr
+    assert "Traceback (most recent call last)" in result.stderr and "KeyError: 'boom'" in result.stderr
+    assert "rap-train: error" not in result.stderr

@@ -35,10 +35,11 @@ rap-eval
   flow-matching loss and the paper's multi-view metrics (edge and graph success at 15 degrees /
   2.5 % of the registered cloud's longest axis, RE and TE).
 
-Exit codes (all commands): 0 done; 2 bad config, data or checkpoint (one line on stderr);
-4 stopped after loop.max_bad_steps non-finite losses in a row (diagnostic checkpoint written);
-75 stopped by a signal after writing a checkpoint (continue with --resume auto); 76 forced exit after
-a signal (continue from the last checkpoint); 130 interrupted; 1 anything else (with a traceback).
+Exit codes (all commands): 0 done; 2 bad config, data, checkpoint, launch environment or command
+line (one line on stderr: the project's bad-input errors, `_BAD_INPUT`); 4 stopped after
+loop.max_bad_steps non-finite losses in a row (diagnostic checkpoint written); 75 stopped by a signal
+after writing a checkpoint (continue with --resume auto); 76 forced exit after a signal (continue
+from the last checkpoint); 130 interrupted; 1 anything else, a bug (with its traceback).
 """
 
 from __future__ import annotations
@@ -47,17 +48,21 @@ import argparse
 import sys
 from pathlib import Path
 
-from curate.errors import CurationError
+from curate.sample_format import ArchiveError
 from rap_model.checkpoint import CheckpointError
+from rap_model.config_io import ConfigError
 
-from .errors import TrainConfigError
 from .distributed import EXIT_PREEMPTED, LaunchError
+from .errors import TrainDataError
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 4
 EXIT_INTERRUPTED = 130
 _STATUS_EXIT = {"finished": 0, "preempted": EXIT_PREEMPTED, "diverged": EXIT_DIVERGED}
-_BAD_INPUT = (TrainConfigError, CheckpointError, CurationError, LaunchError, ValueError)
+# Bad input, each a one-line message naming the key, file or variable: ConfigError (train's
+# TrainConfigError and the sections' own checks), TrainDataError, CheckpointError, ArchiveError (the
+# curated data), LaunchError. Anything else is a bug and keeps its traceback (exit 1).
+_BAD_INPUT = (ConfigError, TrainDataError, CheckpointError, ArchiveError, LaunchError)
 
 
 def train_parser() -> argparse.ArgumentParser:
@@ -129,7 +134,10 @@ def export_checkpoint(checkpoint: str | Path, format: str, out: str | Path, ema:
     if ema and state["ema"] is None:
         raise CheckpointError(f"{checkpoint}: --ema asked for, but the run kept no EMA (optim.ema_decay was null)")
     use_ema = state["ema"] is not None if ema is None else ema
-    model = RAPModel(ModelConfig.from_dict(state["model_config"]))
+    try:
+        model = RAPModel(ModelConfig.from_dict(state["model_config"]))
+    except ValueError as error:
+        raise CheckpointError(f"{checkpoint}: bad model config ({error})") from None
     load_state_dict_strict(model, state["model"], str(checkpoint))
     if use_ema:
         average = EMA(model, state["ema"]["decay"])
@@ -149,14 +157,28 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("model", type=Path, help="exported model: native folder or RAP checkpoint file")
     p.add_argument("--manifest", required=True, action="append", type=Path, help="curated folder or manifest (repeatable)")
     p.add_argument("--split", default="val", choices=["train", "val"])
-    p.add_argument("--samples", type=int, default=32, help="samples to register (the split's first ones)")
-    p.add_argument("--steps", type=int, default=10, help="Euler steps")
-    p.add_argument("--generations", type=int, default=1, help="generations per sample; the most rigid is kept")
+    p.add_argument("--samples", type=_at_least(0), default=32, help="samples to register (the split's first ones)")
+    p.add_argument("--steps", type=_at_least(1), default=10, help="Euler steps")
+    p.add_argument("--generations", type=_at_least(1), default=1, help="generations per sample; the most rigid is kept")
     p.add_argument("--no-rigidity-forcing", action="store_true")
-    p.add_argument("--max-tokens", type=int, default=110_000, help="tokens per batch")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-tokens", type=_at_least(1), default=110_000, help="tokens per batch")
+    p.add_argument("--seed", type=_at_least(0), default=0)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     return p
+
+
+def _at_least(minimum: int):
+    """An argparse type: an integer >= minimum (argparse reports anything else and exits 2)."""
+    def integer(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+
+    return integer
 
 
 def evaluate_main(argv: list[str] | None = None) -> int:
@@ -175,7 +197,7 @@ def _evaluate(args) -> int:
 
     index = SampleIndex.from_manifests(args.manifest, split=args.split)
     if len(index) == 0:
-        raise TrainConfigError(f"{', '.join(map(str, args.manifest))}: no {args.split} samples to evaluate")
+        raise TrainDataError(f"{', '.join(map(str, args.manifest))}: no {args.split} samples to evaluate")
     model = load_checkpoint(args.model)
     check_descriptor(model.config, index.descriptor_name, index.descriptor_dim)
     dist = init_distributed(args.device)

@@ -34,7 +34,7 @@ from rap_model.attention import AttentionBackend
 from rap_model.canonical import CanonicalConfig
 from rap_model.config_io import apply_overrides, build, errors_as, plain, read_yaml_mapping
 from rap_model.flow import FlowConfig
-from rap_model.model import MODEL_CONFIGS, ModelConfig
+from rap_model.model import MODEL_CONFIGS, ModelConfig, build_model_config
 
 from .data import BadSamplePolicy, DataConfig
 from .distributed import Device
@@ -64,6 +64,10 @@ class ModelSettings:
             check(key not in _DATA_DEFINED_MODEL_FIELDS, f"overrides.{key}",
                   "is set by the data (the manifests' descriptor) or by model.name, not by an override")
             check(key in known, f"overrides.{key}", f"not a model field; known: {', '.join(sorted(known))}")
+        try:  # the overridden values, as build_model takes them (descriptor fields aside)
+            build_model_config(self.name, **self.overrides)
+        except ValueError as error:
+            raise TrainConfigError(f"config key overrides: {error}") from None
 
 
 @dataclass

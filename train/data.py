@@ -41,7 +41,8 @@ from curate.manifest import manifest_path, read_tables
 from curate.reader import SampleReader
 from curate.sample_format import ArchiveError, Sample, decode_sample
 from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, pack_samples
-from .errors import check
+
+from .errors import TrainDataError, check
 from .planner import EpochPlan, PlannerConfig, crop_view_sizes
 
 BadSamplePolicy = Literal["skip", "fail"]  # a corrupt sample: warn and count it, or stop
@@ -118,7 +119,7 @@ class SampleIndex:
         paths = tuple(manifest_path(m).absolute() for m in manifests)
         duplicates = sorted({str(p) for p in paths if paths.count(p) > 1})
         if duplicates:
-            raise ValueError(f"SampleIndex: manifest {duplicates[0]} is listed more than once")
+            raise TrainDataError(f"SampleIndex: manifest {duplicates[0]} is listed more than once")
         columns: dict[str, list[np.ndarray]] = {name: [] for name in ("source", "shard", "tokens", "n_views", "sum_sq")}
         keys: list[str] = []
         datasets, descriptors = [], []
@@ -139,7 +140,7 @@ class SampleIndex:
         mismatched = [(p, d) for p, d in zip(paths, descriptors) if d != descriptors[0]]
         if mismatched:
             (name0, dim0, id0), (path, (name, dim, id_)) = descriptors[0], mismatched[0]
-            raise ValueError(
+            raise TrainDataError(
                 f"manifests disagree on the descriptor: {paths[0]} has {name0} ({dim0}-d, id {id0}), {path} has "
                 f"{name} ({dim}-d, id {id_}); a model takes one descriptor (same weights, convention and patch "
                 "radius), so curate every dataset with the same one"
@@ -193,7 +194,7 @@ def _single_descriptor(path: Path, table) -> tuple[str, int, str | None]:
                      key=str)
     if len(triples) != 1:
         listed = ", ".join(f"{name} ({dim}-d, id {id_})" for name, dim, id_ in triples)
-        raise ValueError(f"{path}: samples with different descriptors in one manifest: {listed}")
+        raise TrainDataError(f"{path}: samples with different descriptors in one manifest: {listed}")
     name, dim, id_ = triples[0]
     return name, int(dim), id_
 
@@ -220,7 +221,7 @@ class DatasetMixture:
         self._members = [index.source_samples(s) for s in range(len(index.manifests))]
         self.counts = tuple(int(round(w * len(m))) for w, m in zip(weights, self._members))
         if sum(self.counts) == 0:
-            raise ValueError("DatasetMixture: the weights draw no samples")
+            raise TrainDataError("DatasetMixture: the weights draw no samples")
 
     def epoch_samples(self, epoch: int) -> np.ndarray:
         """Sample ids of `epoch` (some may repeat), grouped by manifest; the planner shuffles them."""

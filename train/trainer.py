@@ -45,7 +45,8 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 
 from rap_model import __version__
-from rap_model.checkpoint import load_state_dict_strict
+from rap_model.attention import resolve_backend
+from rap_model.checkpoint import CheckpointError, load_state_dict_strict
 from rap_model.flow import flow_matching_step
 from rap_model.model import build_model
 
@@ -55,6 +56,7 @@ from .checkpoint import (Counters, Position, check_resumable, checkpoint_dir, ch
 from .config import TrainConfig, dump_config
 from .data import DatasetMixture, ManifestDataset, PlanBatchSampler, SampleIndex, build_loader
 from .distributed import Distributed, StopSignals, requeue_slurm_job
+from .errors import TrainConfigError, TrainDataError
 from .planner import CostModel, EpochPlan, TokenBudgetPlanner
 from .plots import plot_loss_curves
 from .runlog import RunLog
@@ -101,7 +103,7 @@ class Trainer:
         manifests = [m.path for m in config.data.manifests]
         self.index = SampleIndex.from_manifests(manifests, split="train")
         if len(self.index) == 0:
-            raise ValueError(f"no training samples (split 'train') in {', '.join(manifests)}")
+            raise TrainDataError(f"no training samples (split 'train') in {', '.join(manifests)}")
         self.mixture = DatasetMixture(self.index, [m.weight for m in config.data.manifests], seed=config.seed)
         self.dataset = ManifestDataset(self.index, train=True, canonical=config.canonical, seed=config.seed,
                                        on_bad_sample=loop.on_bad_sample, verify_checksums=config.data.verify_checksums)
@@ -119,6 +121,7 @@ class Trainer:
         self.model.cuda_bf16 = config.model.cuda_bf16
         self.model.set_activation_checkpointing(config.model.activation_checkpointing)
         self.model.to(dist.device)
+        self._check_attention_backend()
         self.train_model = self.model
         if dist.enabled:
             device_ids = [dist.device.index] if dist.device.type == "cuda" else None
@@ -222,7 +225,7 @@ class Trainer:
             self.counters.bad_steps += 1
             self.counters.consecutive_bad_steps += 1
             self.say(f"warning: non-finite loss {loss} / gradient norm {grad_norm} at step "
-                      f"{self.position.global_step}; update skipped ({self.counters.bad_steps} so far)")
+                     f"{self.position.global_step}; update skipped ({self.counters.bad_steps} so far)")
         self.optimizers.zero_grad(set_to_none=True)
         self.counters.tokens += int(tokens)
         self.counters.samples += int(samples)
@@ -263,6 +266,16 @@ class Trainer:
         if self.dist.is_main and self.requeue and requeue_slurm_job():
             self.say("requeued the SLURM job")
 
+    def _check_attention_backend(self) -> None:
+        """Refuse a backend that cannot run here now rather than at the first step."""
+        bf16 = self.dist.device.type == "cuda" and self.config.model.cuda_bf16  # the trunk's autocast
+        q = torch.empty(1, self.model.config.heads, self.model.config.head_dim, device=self.dist.device,
+                        dtype=torch.bfloat16 if bf16 else torch.float32)
+        try:
+            resolve_backend(self.config.model.attention_backend, q)
+        except ValueError as error:  # also names the value of RAP_ATTENTION_BACKEND when it replaces "auto"
+            raise TrainConfigError(f"config key model.attention_backend: {error}") from None
+
     def _data_identity(self) -> dict:
         return {"descriptor_name": self.index.descriptor_name, "descriptor_dim": self.index.descriptor_dim,
                 "descriptor_id": self.index.descriptor_id,
@@ -273,20 +286,22 @@ class Trainer:
         """Continue from checkpoint `state` (read from `path`)."""
         check_resumable(path, state["data"], self._data_identity(), self.dist.world_size, len(self.samplers))
         load_state_dict_strict(self.model, state["model"], str(path))
-        self.optimizers.load_state_dict(state["optimizers"])
-        self.schedule.load_state_dict(state["schedule"])
-        if self.ema is not None:
-            if state["ema"] is None:
-                self.say(f"{path} has no EMA: the average starts from the restored weights")
-            else:
+        try:  # a ValueError here: the states of another optimizer setup, or an EMA of another optim.ema_decay
+            self.optimizers.load_state_dict(state["optimizers"])
+            self.schedule.load_state_dict(state["schedule"])
+            if self.ema is not None and state["ema"] is not None:
                 self.ema.load_state_dict(state["ema"])
+        except ValueError as error:
+            raise CheckpointError(f"{path}: {error}") from None
+        if self.ema is not None and state["ema"] is None:
+            self.say(f"{path} has no EMA: the average starts from the restored weights")
         self.position, self.counters = Position(**state["position"]), Counters(**state["counters"])
         if len(state["rng"]) == self.dist.world_size:
             set_rng_state(state["rng"][self.dist.rank])
         self.last_saved_step = self.position.global_step
         self.last_checkpoint = path
         self.say(f"resumed from {path} at epoch {self.position.epoch}, step {self.position.step_in_epoch} "
-                  f"(global step {self.position.global_step})")
+                 f"(global step {self.position.global_step})")
         self.log.record("resume", self.position.global_step, {"path": str(path), **asdict(self.position)})
 
     # ----------------------------------------------------------------------------------------------
@@ -342,8 +357,8 @@ class Trainer:
     def plan(self, epoch: int) -> EpochPlan:
         plan = self.planner.plan(epoch, self.mixture.epoch_samples(epoch))
         if plan.n_steps == 0:
-            raise ValueError(f"epoch {epoch}: {plan.stats.samples} training samples cannot give each of the "
-                             f"{self.planner.world_size} ranks x micro-batches a batch")
+            raise TrainDataError(f"epoch {epoch}: {plan.stats.samples} training samples cannot give each of the "
+                                 f"{self.planner.world_size} ranks x micro-batches a batch")
         return plan
 
     def progress(self, plan: EpochPlan):
