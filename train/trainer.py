@@ -29,6 +29,9 @@ mean, whatever the split of the tokens over ranks and micro-batches. N comes fro
 
 Precision: on CUDA the model's trunk runs under bf16 autocast (model.cuda_bf16, inside RAPModel); its
 velocity head, the loss, the weights and the optimizer states stay fp32. On CPU everything is fp32.
+
+(A little over 350 lines: the Trainer's state and the hooks that change it stay together; the epoch
+loop, the run log and the plots are already out, in train.loop, train.runlog and train.plots.)
 """
 
 from __future__ import annotations
