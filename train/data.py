@@ -1,5 +1,7 @@
 """Training data: curated manifests -> per-epoch mixtures -> canonical samples -> packed batches.
 
+- `DataConfig`: the `data` section of the training config: the manifests and their weights, how
+  they are loaded, and the planner's batching (it extends `train.planner.PlannerConfig`).
 - `SampleIndex`: the small per-sample numbers of one or more manifests (key, source manifest,
   shard, tokens, views, sum of squared view tokens), for the planner and the mixture. It refuses
   manifests whose descriptors differ (a model takes one descriptor) and exposes the descriptor
@@ -17,14 +19,18 @@
 - `PlanBatchSampler` + `build_loader`: one rank's batches of an `EpochPlan` from a start step,
   through a DataLoader whose workers persist across epochs (each verifies a shard once per run);
   `collate_samples` packs them into a `LoaderBatch` (the PackedBatch plus what was skipped).
+
+(Over 350 lines on purpose: the stages share the sample identity (LoadRequest, the seeded streams)
+and this is the one module of train that reads curate's archive; it is split once curate's archive
+modules have settled in curate/archive/.)
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, NamedTuple, Sequence
+from typing import Iterator, Literal, NamedTuple, Sequence, get_args
 
 import numpy as np
 import pyarrow.compute as pc
@@ -34,9 +40,11 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from curate.archive import ArchiveError, Sample, SampleReader, decode_sample, manifest_path, read_tables
 from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, pack_samples
 
-from .planner import EpochPlan, crop_view_sizes
+from .errors import TrainDataError, check
+from .planner import EpochPlan, PlannerConfig, crop_view_sizes
 
-BAD_SAMPLE_POLICIES = ("skip", "fail")
+BadSamplePolicy = Literal["skip", "fail"]  # a corrupt sample: warn and count it, or stop
+BAD_SAMPLE_POLICIES: tuple[str, ...] = get_args(BadSamplePolicy)
 SPLITS = ("train", "val", None)  # None: every sample
 _MIXTURE_STREAM = 0x4D495854  # per-epoch draws of the mixture
 _AUGMENT_STREAM = 0x41554721  # per-sample crops, rotations and scale jitter
@@ -46,6 +54,35 @@ _INDEX_COLUMNS = ["key", "shard", "split", "dataset", "n_views", "n_tokens", "su
 
 class BadSampleWarning(UserWarning):
     """A sample was skipped because its shard or its own data is corrupt."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Config
+
+
+@dataclass(frozen=True)
+class ManifestSource:
+    """One curated dataset: its manifest (file or folder) and its weight in the mixture."""
+
+    path: str
+    weight: float = 1.0
+
+    def __post_init__(self):
+        check(self.weight > 0, "weight", f"must be positive, got {self.weight}")
+
+
+@dataclass(frozen=True)
+class DataConfig(PlannerConfig):
+    """The planner's max_tokens, oversize and lookahead, plus the data's sources and loading."""
+
+    manifests: list[ManifestSource] = field(default_factory=list)
+    loader_workers: int = 4  # DataLoader worker processes per rank (0: load in the training process)
+    verify_checksums: bool = True  # sha256 of each shard the first time a process opens it
+
+    def __post_init__(self):
+        super().__post_init__()
+        check(len(self.manifests) > 0, "manifests", "give at least one {path, weight}")
+        check(self.loader_workers >= 0, "loader_workers", f"must be >= 0, got {self.loader_workers}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -80,7 +117,7 @@ class SampleIndex:
         paths = tuple(manifest_path(m).absolute() for m in manifests)
         duplicates = sorted({str(p) for p in paths if paths.count(p) > 1})
         if duplicates:
-            raise ValueError(f"SampleIndex: manifest {duplicates[0]} is listed more than once")
+            raise TrainDataError(f"SampleIndex: manifest {duplicates[0]} is listed more than once")
         columns: dict[str, list[np.ndarray]] = {name: [] for name in ("source", "shard", "tokens", "n_views", "sum_sq")}
         keys: list[str] = []
         datasets, descriptors = [], []
@@ -101,7 +138,7 @@ class SampleIndex:
         mismatched = [(p, d) for p, d in zip(paths, descriptors) if d != descriptors[0]]
         if mismatched:
             (name0, dim0, id0), (path, (name, dim, id_)) = descriptors[0], mismatched[0]
-            raise ValueError(
+            raise TrainDataError(
                 f"manifests disagree on the descriptor: {paths[0]} has {name0} ({dim0}-d, id {id0}), {path} has "
                 f"{name} ({dim}-d, id {id_}); a model takes one descriptor (same weights, convention and patch "
                 "radius), so curate every dataset with the same one"
@@ -155,7 +192,7 @@ def _single_descriptor(path: Path, table) -> tuple[str, int, str | None]:
                      key=str)
     if len(triples) != 1:
         listed = ", ".join(f"{name} ({dim}-d, id {id_})" for name, dim, id_ in triples)
-        raise ValueError(f"{path}: samples with different descriptors in one manifest: {listed}")
+        raise TrainDataError(f"{path}: samples with different descriptors in one manifest: {listed}")
     name, dim, id_ = triples[0]
     return name, int(dim), id_
 
@@ -182,7 +219,7 @@ class DatasetMixture:
         self._members = [index.source_samples(s) for s in range(len(index.manifests))]
         self.counts = tuple(int(round(w * len(m))) for w, m in zip(weights, self._members))
         if sum(self.counts) == 0:
-            raise ValueError("DatasetMixture: the weights draw no samples")
+            raise TrainDataError("DatasetMixture: the weights draw no samples")
 
     def epoch_samples(self, epoch: int) -> np.ndarray:
         """Sample ids of `epoch` (some may repeat), grouped by manifest; the planner shuffles them."""
