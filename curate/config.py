@@ -18,13 +18,13 @@ from rap_model.features import KeypointConfig
 from .errors import CurateConfigError, CurationError
 
 Kind = Literal["scan", "submap"]
-Layout = Literal["kitti", "folder", "rosbag", "mcap"]
+SourceName = Literal["kitti", "folder", "rosbag", "mcap"]  # registered source types (curate.sources)
 PoseSource = Literal["auto", "tf", "topic", "file", "kiss-icp"]  # see curate.sources.bags.poses
 TimeUnit = Literal["auto", "s", "ms", "us", "ns"]
 DeskewMode = Literal["auto", "on", "off"]
 Proposal = Literal["local", "uniform"]
 KINDS: tuple[str, ...] = get_args(Kind)
-LAYOUTS: tuple[str, ...] = get_args(Layout)
+SOURCE_NAMES: tuple[str, ...] = get_args(SourceName)
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSource)
 TIME_UNITS: tuple[str, ...] = get_args(TimeUnit)
 # The keys of a preset's `recording:` mapping that are config defaults; the others document the dataset.
@@ -74,7 +74,7 @@ class DeskewConfig:
 class RecordingConfig:
     """How a recording is read. Presets give a dataset's usual values (manifests/datasets.yaml `recording:`)."""
 
-    source: Layout | None = None  # the recording's layout; None: the dataset's name decides
+    source: SourceName | None = None  # the source type that reads the recording; None: the dataset's name decides
     topic: str | None = None  # PointCloud2 topic; None: the recording's only one
     poses: PoseSource = "auto"
     base_frame: str | None = None  # tf: the fixed frame; None: the root of the LiDAR frame's tree

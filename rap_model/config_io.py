@@ -178,6 +178,30 @@ def _describe(value) -> str:
 # Files and overrides
 
 
+_LOADER = None
+
+
+def load_yaml(text: str):
+    """YAML with the 1.2 booleans: only true/false are booleans, so `deskew.mode=off` or `mode: on` stay the
+    strings a config means (PyYAML alone follows YAML 1.1, where on/off/yes/no are booleans too)."""
+    global _LOADER
+    import re
+
+    import yaml
+
+    if _LOADER is None:
+        bool_tag = "tag:yaml.org,2002:bool"
+
+        class Loader(yaml.SafeLoader):
+            pass
+
+        Loader.yaml_implicit_resolvers = {first: [(tag, rx) for tag, rx in resolvers if tag != bool_tag]
+                                          for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+        Loader.add_implicit_resolver(bool_tag, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
+        _LOADER = Loader
+    return yaml.load(text, Loader=_LOADER)
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
     """`a.b.c=value` -> (["a", "b", "c"], YAML-parsed value)."""
     key, sep, raw = text.partition("=")
@@ -189,7 +213,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     import yaml
 
     try:
-        value = yaml.safe_load(raw) if raw.strip() else None
+        value = load_yaml(raw) if raw.strip() else None
     except yaml.YAMLError as error:
         raise ConfigError(f"config key {key.strip()}: value {raw!r} is not valid YAML ({_first_line(error)})") from None
     return parts, value
@@ -225,7 +249,7 @@ def read_yaml_mapping(path: str | Path) -> dict:
     import yaml
 
     try:
-        values = yaml.safe_load(text)
+        values = load_yaml(text)
     except yaml.YAMLError as error:
         raise ConfigError(f"config file {path}: not valid YAML ({_first_line(error)})") from None
     if values is None:

@@ -202,3 +202,11 @@ def test_curate_folder_name_and_bad_input(kitti_as_pcd_folder, tmp_path, capsys)
     assert "keyframes.min_time is 0.5 s but the recording has no frame times" in err and "--times FILE" in err
     assert curate_main(["--dataset", "folder", "--name", "a/b", "--root", str(scans), "--out", str(tmp_path / "o4")]) == 2
     assert "--name 'a/b'" in capsys.readouterr().err
+
+
+def test_deskew_off_as_the_error_says():
+    """`--set deskew.mode=off` (the hint above) is the string "off", not YAML 1.1's boolean False."""
+    from curate.config import build_config, parse_assignments
+
+    config = build_config("folder", "scan", ("--set", parse_assignments(["deskew.mode=off"])))
+    assert config.deskew.mode == "off"

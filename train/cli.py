@@ -48,7 +48,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from curate.sample_format import ArchiveError
+from curate.archive import ArchiveError
 from rap_model.checkpoint import CheckpointError
 from rap_model.config_io import ConfigError
 

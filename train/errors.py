@@ -7,7 +7,7 @@
   with different descriptors, too few samples for the ranks).
 
 The others a run may end with are `rap_model.checkpoint.CheckpointError` (checkpoints),
-`curate.sample_format.ArchiveError` (unreadable or corrupt curated data) and
+`curate.archive.ArchiveError` (unreadable or corrupt curated data) and
 `train.distributed.LaunchError` (the launcher's environment).
 """
 
