@@ -16,6 +16,12 @@ def kitti_root() -> Path:
 
 
 @pytest.fixture(scope="session")
+def shared_root() -> Path:
+    """../shared (or $RAP_SHARED): test data, weights and tools; it may be missing (tests then skip)."""
+    return shared_dir()
+
+
+@pytest.fixture(scope="session")
 def kitti_dataset() -> Path:
     root = kitti_root()
     if not (root / "sequences" / "00" / "velodyne").is_dir():

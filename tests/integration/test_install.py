@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("curate", "rap_model", "train")
 
 
@@ -53,9 +53,9 @@ def test_console_script_help(command):
     assert result.stdout.startswith("usage:") and " ".join(command) in result.stdout.splitlines()[0]
 
 
-def test_every_import_is_declared():
+def test_every_import_is_declared(shared_root):
     """../shared/tools/check-deps.py maps each import to its distribution and compares with pyproject.toml."""
-    tool = REPO.parent / "shared" / "tools" / "check-deps.py"
+    tool = shared_root / "tools" / "check-deps.py"
     if not tool.is_file():
         pytest.skip(f"{tool} not found")
     result = subprocess.run([sys.executable, str(tool), "--optional", "flash-attn"], cwd=REPO, capture_output=True,

@@ -16,7 +16,7 @@ from rap_model.registration import register, register_keypoints
 from train.cli import export_main, train_main
 from train.runlog import read_metrics
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 pytestmark = pytest.mark.slow
 

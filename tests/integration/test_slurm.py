@@ -19,14 +19,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, shared_dir
 from curate.archive import SampleReader, ShardWriter, encode_sample, read_manifest, sample_row, write_manifest
 from curate.archive.merge import merge_main
 from curate.errors import CurationError
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
 
-LOCAL_SLURM = shared_dir() / "tools" / "local-slurm.sh"
+REPO = Path(__file__).resolve().parents[2]
 SLURM_DIR = Path(os.environ.get("SLURM_LOCAL_DIR", "/tmp/slurm-local"))
 DAEMON_PID_FILES = {  # stopped in this order
     "slurmd": SLURM_DIR / "run" / "slurmd.pid",
@@ -207,9 +206,10 @@ class Slurm:
 
 
 @pytest.fixture(scope="module")
-def slurm():
-    if not LOCAL_SLURM.is_file():
-        pytest.skip(f"{LOCAL_SLURM} not found (set RAP_SHARED)")
+def slurm(shared_root):
+    local_slurm = shared_root / "tools" / "local-slurm.sh"
+    if not local_slurm.is_file():
+        pytest.skip(f"{local_slurm} not found (set RAP_SHARED)")
     if any(shutil.which(b) is None for b in SLURM_BINARIES):
         reason = _install_slurm()
         missing = [b for b in SLURM_BINARIES if shutil.which(b) is None]
@@ -219,7 +219,7 @@ def slurm():
     # nproc, which the script sizes the node with, honours OMP_NUM_THREADS: the node must get every core.
     environment = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_THREAD_LIMIT")}
     try:
-        result = subprocess.run(["bash", str(LOCAL_SLURM)], capture_output=True, text=True, timeout=120,
+        result = subprocess.run(["bash", str(local_slurm)], capture_output=True, text=True, timeout=120,
                                 env=environment)
     except subprocess.TimeoutExpired:
         result = None

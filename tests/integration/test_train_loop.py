@@ -1,4 +1,4 @@
-"""The training loop on a small curated synthetic set: outputs, preemption and exact resumption, truncated
+"""The training loop on a small curated_synthetic synthetic set: outputs, preemption and exact resumption, truncated
 checkpoints, non-finite losses, corrupt samples, refused resumptions, and the rap-train command line."""
 
 from __future__ import annotations
@@ -27,14 +27,9 @@ from train.plots import loss_curves
 from train.runlog import read_metrics
 from train.trainer import Trainer
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TINY = REPO / "configs" / "tiny.yaml"
 STEPS = 9  # 3 epochs of 3 steps on the 7 training samples
-
-
-@pytest.fixture(scope="module")
-def curated(curated_synthetic) -> Path:
-    return curated_synthetic
 
 
 def overrides(manifest: Path, out_dir: Path, *extra: str) -> list[str]:
@@ -84,10 +79,10 @@ def stop_at(monkeypatch, global_step: int, signum: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def reference(curated, tmp_path_factory) -> Path:
+def reference(curated_synthetic, tmp_path_factory) -> Path:
     """An uninterrupted run of STEPS steps (EMA on, validation at the end)."""
     out = tmp_path_factory.mktemp("reference") / "run"
-    result = train(config_for(curated, out))
+    result = train(config_for(curated_synthetic, out))
     assert result.status == "finished" and result.position.global_step == STEPS
     return out
 
@@ -119,33 +114,33 @@ def test_run_records_config_metrics_checkpoints_and_plot(reference):
     assert stop["kind"] == "stop" and stop["status"] == "finished" and stop["bad_steps"] == 0
 
 
-def test_sigterm_mid_epoch_then_resume_gives_the_same_curve(curated, reference, tmp_path, monkeypatch):
+def test_sigterm_mid_epoch_then_resume_gives_the_same_curve(curated_synthetic, reference, tmp_path, monkeypatch):
     out = tmp_path / "run"
     stop_at(monkeypatch, 4, signal.SIGTERM)  # epoch 1, its second step
-    stopped = train(config_for(curated, out))
+    stopped = train(config_for(curated_synthetic, out))
     assert stopped.status == "preempted" and stopped.position.global_step == 4
     assert stopped.checkpoint == checkpoint_path(out / "checkpoints", 4)
     assert load_state(stopped.checkpoint)["position"] == {"epoch": 1, "step_in_epoch": 1, "global_step": 4}
     monkeypatch.undo()
-    resumed = train(config_for(curated, out), resume="auto")
+    resumed = train(config_for(curated_synthetic, out), resume="auto")
     assert resumed.status == "finished" and resumed.local_steps == STEPS - 4
     assert train_losses(out) == train_losses(reference)  # exactly
     assert_same_weights(final_state(out), final_state(reference))
 
 
-def test_sigusr1_outside_slurm_stops_without_requeue(curated, tmp_path, monkeypatch, capsys):
+def test_sigusr1_outside_slurm_stops_without_requeue(curated_synthetic, tmp_path, monkeypatch, capsys):
     monkeypatch.delenv("SLURM_JOB_ID", raising=False)
     stop_at(monkeypatch, 2, signal.SIGUSR1)
-    result = train(config_for(curated, tmp_path / "run"))
+    result = train(config_for(curated_synthetic, tmp_path / "run"))
     assert result.status == "preempted" and result.position.global_step == 2
     output = capsys.readouterr().out
     assert "SIGUSR1 received" in output and "requeued" not in output
 
 
-def test_rap_train_killed_by_sigterm_resumes_from_its_checkpoint(curated, reference, tmp_path):
+def test_rap_train_killed_by_sigterm_resumes_from_its_checkpoint(curated_synthetic, reference, tmp_path):
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "RANK", "WORLD_SIZE"))}
-    command = [sys.executable, "-m", "train.cli", "--config", str(TINY), *overrides(curated, out), "--resume", "auto"]
+    command = [sys.executable, "-m", "train.cli", "--config", str(TINY), *overrides(curated_synthetic, out), "--resume", "auto"]
     process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 120
     while steps_logged(out) < 2 and process.poll() is None:
@@ -157,17 +152,17 @@ def test_rap_train_killed_by_sigterm_resumes_from_its_checkpoint(curated, refere
     stopped_at = max(train_losses(out))
     assert 2 <= stopped_at < STEPS and "SIGTERM received" in output
     assert list_checkpoints(out / "checkpoints")[0] == checkpoint_path(out / "checkpoints", stopped_at)
-    assert train_main(["--config", str(TINY), *overrides(curated, out), "--resume", "auto"]) == 0
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, out), "--resume", "auto"]) == 0
     assert train_losses(out) == train_losses(reference)
     assert_same_weights(final_state(out), final_state(reference))
 
 
-def test_truncated_newest_checkpoint_is_passed_over(curated, reference, tmp_path, capsys):
+def test_truncated_newest_checkpoint_is_passed_over(curated_synthetic, reference, tmp_path, capsys):
     out = tmp_path / "run"
     shutil.copytree(reference, out)
     newest = checkpoint_path(out / "checkpoints", STEPS)
     newest.write_bytes(newest.read_bytes()[:4096])
-    result = train(config_for(curated, out), resume="auto")
+    result = train(config_for(curated_synthetic, out), resume="auto")
     assert "passing over" in capsys.readouterr().err
     assert result.status == "finished" and result.local_steps == 3  # steps 7..9 again, from step 6's checkpoint
     assert train_losses(out) == train_losses(reference)
@@ -189,9 +184,9 @@ def poison_losses(monkeypatch, bad_calls: set[int]) -> None:
     monkeypatch.setattr(trainer_module, "flow_matching_step", flow_matching_step)
 
 
-def test_a_nan_loss_skips_the_update_and_is_counted(curated, reference, tmp_path, monkeypatch):
+def test_a_nan_loss_skips_the_update_and_is_counted(curated_synthetic, reference, tmp_path, monkeypatch):
     poison_losses(monkeypatch, {1})
-    result = train(config_for(curated, tmp_path / "run", "loop.max_steps=3"))
+    result = train(config_for(curated_synthetic, tmp_path / "run", "loop.max_steps=3"))
     assert result.status == "finished" and result.counters.bad_steps == 1
     assert result.counters.consecutive_bad_steps == 0
     records = [r for r in read_metrics(tmp_path / "run" / "metrics.jsonl") if r["kind"] == "train"]
@@ -200,10 +195,10 @@ def test_a_nan_loss_skips_the_update_and_is_counted(curated, reference, tmp_path
     assert all(torch.isfinite(v).all() for v in final_state(tmp_path / "run")["model"].values())
 
 
-def test_nan_losses_in_a_row_stop_with_a_diagnostic_checkpoint(curated, tmp_path, monkeypatch, capsys):
+def test_nan_losses_in_a_row_stop_with_a_diagnostic_checkpoint(curated_synthetic, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     poison_losses(monkeypatch, set(range(2, 100)))
-    code = train_main(["--config", str(TINY), *overrides(curated, out, "loop.max_bad_steps=3")])
+    code = train_main(["--config", str(TINY), *overrides(curated_synthetic, out, "loop.max_bad_steps=3")])
     assert code == 4
     assert "3 non-finite losses in a row at step 5" in capsys.readouterr().out
     diagnostic = list_checkpoints(out / "checkpoints", "diagnostic")
@@ -214,9 +209,9 @@ def test_nan_losses_in_a_row_stop_with_a_diagnostic_checkpoint(curated, tmp_path
     assert latest_valid_state(out / "checkpoints")[0].name == "step_000000003.pt"  # auto never resumes it
 
 
-def corrupt_copy(curated: Path, destination: Path) -> str:
-    """A copy of the curated set with one training sample's features member overwritten."""
-    shutil.copytree(curated, destination)
+def corrupt_copy(curated_synthetic: Path, destination: Path) -> str:
+    """A copy of the curated_synthetic set with one training sample's features member overwritten."""
+    shutil.copytree(curated_synthetic, destination)
     samples, _, _ = read_manifest(destination)
     row = samples[samples["split"] == "train"].iloc[0]
     with open(destination / row["shard"], "r+b") as handle:
@@ -225,9 +220,9 @@ def corrupt_copy(curated: Path, destination: Path) -> str:
     return row["key"]
 
 
-def test_corrupt_samples_are_skipped_and_counted_or_stop_the_run(curated, tmp_path, capsys):
+def test_corrupt_samples_are_skipped_and_counted_or_stop_the_run(curated_synthetic, tmp_path, capsys):
     data = tmp_path / "corrupt"
-    key = corrupt_copy(curated, data)
+    key = corrupt_copy(curated_synthetic, data)
     with pytest.warns(BadSampleWarning, match=key):
         result = train(config_for(data, tmp_path / "skip", "data.verify_checksums=false", "loop.max_steps=3"))
     assert result.status == "finished" and result.counters.bad_samples == 1
@@ -239,27 +234,27 @@ def test_corrupt_samples_are_skipped_and_counted_or_stop_the_run(curated, tmp_pa
     assert code == 2 and key in error and error.count("\n") == 1
 
 
-def test_resumption_is_refused_for_other_data_or_another_plan(curated, reference, tmp_path, capsys):
+def test_resumption_is_refused_for_other_data_or_another_plan(curated_synthetic, reference, tmp_path, capsys):
     with pytest.raises(CheckpointError, match="micro_batches"):
-        train(config_for(curated, tmp_path / "other", "loop.micro_batches=2"), resume=str(checkpoint_path(
+        train(config_for(curated_synthetic, tmp_path / "other", "loop.micro_batches=2"), resume=str(checkpoint_path(
             reference / "checkpoints", STEPS)))
     state = final_state(reference)
     state["data"]["descriptor_name"], state["data"]["descriptor_dim"] = "minispinnet", 32
     tampered = save_state(state, tmp_path / "tampered.pt")
     with pytest.raises(CheckpointError, match="trained on descriptor 'minispinnet' .32-d, id .*. but the data has 'fpfh'"):
-        train(config_for(curated, tmp_path / "other"), resume=str(tampered))
+        train(config_for(curated_synthetic, tmp_path / "other"), resume=str(tampered))
     state = final_state(reference)
     state["data"]["descriptor_id"] = "0123456789abcdef"  # same name and dimension, other weights or radius
     tampered = save_state(state, tmp_path / "tampered_id.pt")
     with pytest.raises(CheckpointError, match="id 0123456789abcdef. but the data has 'fpfh'"):
-        train(config_for(curated, tmp_path / "other"), resume=str(tampered))
+        train(config_for(curated_synthetic, tmp_path / "other"), resume=str(tampered))
     # a new run into a folder that has checkpoints would mix two runs
-    assert train_main(["--config", str(TINY), *overrides(curated, reference)]) == 2
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, reference)]) == 2
     assert "pass --resume auto" in capsys.readouterr().err
 
 
-def test_config_errors_are_one_line_naming_the_key(curated, tmp_path, capsys):
-    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path), "optim.matrix_lr=fast"]) == 2
+def test_config_errors_are_one_line_naming_the_key(curated_synthetic, tmp_path, capsys):
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path), "optim.matrix_lr=fast"]) == 2
     error = capsys.readouterr().err
     assert error == "rap-train: error: config key optim.matrix_lr: expected a number, got str 'fast'\n"
     assert train_main(["--config", str(tmp_path / "missing.yaml")]) == 2
@@ -267,26 +262,26 @@ def test_config_errors_are_one_line_naming_the_key(curated, tmp_path, capsys):
     assert train_main(["--config", str(TINY), *overrides(tmp_path / "nowhere", tmp_path)]) == 2
     assert "nowhere" in capsys.readouterr().err
     # a backend that cannot run on this CPU, refused before the first step
-    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "b"), "model.attention_backend=torch_varlen"]) == 2
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "b"), "model.attention_backend=torch_varlen"]) == 2
     assert capsys.readouterr().err.startswith("rap-train: error: config key model.attention_backend: attention backend "
                                               "'torch_varlen' cannot run here")
-    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "m"), "model.overrides={depth: 0}"]) == 2
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "m"), "model.overrides={depth: 0}"]) == 2
     assert "config key model.overrides: ModelConfig 'tiny': depth must be a positive integer" in capsys.readouterr().err
 
 
-def test_data_that_cannot_train_and_checkpoints_that_do_not_fit_exit_2(curated, reference, tmp_path, capsys):
+def test_data_that_cannot_train_and_checkpoints_that_do_not_fit_exit_2(curated_synthetic, reference, tmp_path, capsys):
     # weight 0.01 of 7 samples draws none
-    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "w"),
-                       f"data.manifests=[{{path: {curated}, weight: 0.01}}]"]) == 2
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "w"),
+                       f"data.manifests=[{{path: {curated_synthetic}, weight: 0.01}}]"]) == 2
     assert capsys.readouterr().err == "rap-train: error: DatasetMixture: the weights draw no samples\n"
     resume = str(checkpoint_path(reference / "checkpoints", STEPS))
-    assert train_main(["--config", str(TINY), *overrides(curated, tmp_path / "e"), "optim.ema_decay=0.5",
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "e"), "optim.ema_decay=0.5",
                        "--resume", resume]) == 2
     error = capsys.readouterr().err
     assert "the saved average has decay 0.9, this run 0.5" in error and error.count("\n") == 1
 
 
-def test_a_bug_in_the_training_path_keeps_its_traceback(curated, tmp_path, monkeypatch):
+def test_a_bug_in_the_training_path_keeps_its_traceback(curated_synthetic, tmp_path, monkeypatch):
     """Only the project's bad-input errors exit 2 with one line: a ValueError or KeyError of a bug propagates,
     so the process prints its traceback and exits 1."""
     def boom(*args, **kwargs):
@@ -294,8 +289,8 @@ def test_a_bug_in_the_training_path_keeps_its_traceback(curated, tmp_path, monke
 
     monkeypatch.setattr(trainer_module, "flow_matching_step", boom)
     with pytest.raises(ValueError, match="boom"):
-        train_main(["--config", str(TINY), *overrides(curated, tmp_path / "in-process")])
-    argv = ["--config", str(TINY), *overrides(curated, tmp_path / "process")]
+        train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "in-process")])
+    argv = ["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "process")]
     code = ("import sys, train.trainer\n"
             "def boom(*args, **kwargs):\n"
             "    raise KeyError('boom')\n"

@@ -15,7 +15,7 @@ from train.config import TrainConfig, config_from_dict, dump_config, load_config
 from train.distributed import EXIT_FORCED, StopSignals, detect_launch, first_host, requeue_slurm_job
 from train.errors import TrainConfigError
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MANIFEST = ["data.manifests=[{path: some/manifest.parquet}]"]
 
 

@@ -28,11 +28,6 @@ from train.planner import PlannerConfig, TokenBudgetPlanner, crop_view_sizes
 RUN_INFO = {"config": {}, "seed": 0, "version": "0.1.0"}
 
 
-@pytest.fixture(scope="module")
-def curated(curated_synthetic) -> Path:
-    return curated_synthetic
-
-
 def write_archive(directory: Path, count: int, *, descriptor: str = "fpfh", dim: int = 8, per_shard: int = 3,
                   seed: int = 0, dataset: str = "synthetic", with_sum_sq: bool = True) -> Path:
     """Samples of random views written with the curation's own shard and manifest writers."""
@@ -79,11 +74,11 @@ def assert_same_batches(a, b):
 # --- index --------------------------------------------------------------------------------------
 
 
-def test_index_holds_the_manifest_numbers_per_split(curated):
-    samples, _, _ = read_manifest(curated)
-    train = SampleIndex.from_manifests([curated])
-    everything = SampleIndex.from_manifests([curated], split=None)
-    val = SampleIndex.from_manifests([curated / "manifest.parquet"], split="val")
+def test_index_holds_the_manifest_numbers_per_split(curated_synthetic):
+    samples, _, _ = read_manifest(curated_synthetic)
+    train = SampleIndex.from_manifests([curated_synthetic])
+    everything = SampleIndex.from_manifests([curated_synthetic], split=None)
+    val = SampleIndex.from_manifests([curated_synthetic / "manifest.parquet"], split="val")
     assert len(train) + len(val) == len(everything) == len(samples)
     assert train.descriptor_name == "fpfh" and train.descriptor_dim == 33
     rows = samples.set_index("key")
@@ -148,8 +143,8 @@ def test_mixture_draws_round_weight_times_size_per_manifest(tmp_path):
 # --- dataset and augmentation ---------------------------------------------------------------------
 
 
-def test_augmentation_is_seeded_per_epoch_sample_and_draw(curated):
-    index = SampleIndex.from_manifests([curated], split=None)
+def test_augmentation_is_seeded_per_epoch_sample_and_draw(curated_synthetic):
+    index = SampleIndex.from_manifests([curated_synthetic], split=None)
     dataset = ManifestDataset(index, seed=11)
     first = dataset.load(LoadRequest(3, 5, None, 0))
     # Another dataset object, another order of loading: the same sample.
@@ -174,8 +169,8 @@ def test_augmentation_is_seeded_per_epoch_sample_and_draw(curated):
         np.testing.assert_array_equal(got.x0, expected.x0)
 
 
-def test_crop_keeps_a_subset_of_each_view_in_proportion(curated):
-    index = SampleIndex.from_manifests([curated], split=None)
+def test_crop_keeps_a_subset_of_each_view_in_proportion(curated_synthetic):
+    index = SampleIndex.from_manifests([curated_synthetic], split=None)
     dataset = ManifestDataset(index)
     sample = int(np.argmax(index.tokens))
     stored = dataset.open(sample)
@@ -199,8 +194,8 @@ def test_crop_keeps_a_subset_of_each_view_in_proportion(curated):
 # --- loader ---------------------------------------------------------------------------------------
 
 
-def test_two_workers_give_the_same_batches_as_none(curated):
-    index = SampleIndex.from_manifests([curated], split=None)
+def test_two_workers_give_the_same_batches_as_none(curated_synthetic):
+    index = SampleIndex.from_manifests([curated_synthetic], split=None)
     dataset = ManifestDataset(index, seed=3)
     plan = plan_for(index, world_size=2, max_tokens=1500, epoch=2)
     assert plan.n_steps >= 2
@@ -216,8 +211,8 @@ def test_two_workers_give_the_same_batches_as_none(curated):
         assert_same_batches(in_process[1:], run_loader(dataset, plan, rank, workers=0, start_step=1))
 
 
-def test_persistent_workers_follow_the_next_epochs_plan(curated):
-    index = SampleIndex.from_manifests([curated])
+def test_persistent_workers_follow_the_next_epochs_plan(curated_synthetic):
+    index = SampleIndex.from_manifests([curated_synthetic])
     dataset = ManifestDataset(index)
     sampler = PlanBatchSampler(0)
     loader = build_loader(dataset, sampler, workers=2)
@@ -289,28 +284,28 @@ def test_corrupt_sample_is_skipped_alone(tmp_path):
         assert collate_samples([dataset[requests[1]]]).batch is None
 
 
-def test_bad_options_are_refused(curated):
-    index = SampleIndex.from_manifests([curated])
+def test_bad_options_are_refused(curated_synthetic):
+    index = SampleIndex.from_manifests([curated_synthetic])
     with pytest.raises(ValueError, match="on_bad_sample"):
         ManifestDataset(index, on_bad_sample="ignore")
     with pytest.raises(ValueError, match="no manifests"):
         SampleIndex.from_manifests([])
     with pytest.raises(ValueError, match="split must be one of"):
-        SampleIndex.from_manifests([curated], split="test")
+        SampleIndex.from_manifests([curated_synthetic], split="test")
     with pytest.raises(ArchiveError, match="no manifest"):
-        SampleIndex.from_manifests([curated / "missing"])
+        SampleIndex.from_manifests([curated_synthetic / "missing"])
     with pytest.raises(ValueError, match="rank"):
         PlanBatchSampler(1).set_plan(plan_for(index, world_size=1, max_tokens=1000))
 
 
-def test_manifests_with_other_descriptor_weights_or_radius_are_refused(curated, tmp_path):
+def test_manifests_with_other_descriptor_weights_or_radius_are_refused(curated_synthetic, tmp_path):
     """Same descriptor name and dimension, but another descriptor identity (weights, convention or
     patch radius): curate records it per sample, and the index refuses to mix the two."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     other = tmp_path / "other"
-    shutil.copytree(curated, other)
+    shutil.copytree(curated_synthetic, other)
     manifest = other / "manifest.parquet"
     table = pq.read_table(manifest)
     frame = table.to_pandas()
@@ -320,4 +315,4 @@ def test_manifests_with_other_descriptor_weights_or_radius_are_refused(curated, 
                    manifest)
     assert SampleIndex.from_manifests([other]).descriptor_name == "fpfh"
     with pytest.raises(ValueError, match="disagree on the descriptor"):
-        SampleIndex.from_manifests([curated, other])
+        SampleIndex.from_manifests([curated_synthetic, other])

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-MANIFEST = Path(__file__).resolve().parents[1] / "manifests" / "datasets.yaml"
+MANIFEST = Path(__file__).resolve().parents[2] / "manifests" / "datasets.yaml"
 
 # The paper's outdoor LiDAR table, without KITTI: curate reads KITTI's odometry layout natively
 # (curate.sources.kitti), the other eleven are described by a `recording:` mapping.

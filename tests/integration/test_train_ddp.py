@@ -1,4 +1,4 @@
-"""Two-process DDP (gloo, launched by torchrun through the rap-train entry point) on a small curated set:
+"""Two-process DDP (gloo, launched by torchrun through the rap-train entry point) on a small curated_synthetic set:
 the loss decreases, both ranks take the same steps on unequal data, the result equals one process
 with the same global batch (2 micro-batches), and a signal to one rank stops all of them together."""
 
@@ -21,14 +21,9 @@ from train.loop import train
 from train.plots import loss_curves
 from train.runlog import read_metrics
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TINY = REPO / "configs" / "tiny.yaml"
 STEPS = 8
-
-
-@pytest.fixture(scope="module")
-def curated(curated_synthetic) -> Path:
-    return curated_synthetic
 
 
 def overrides(manifest: Path, out_dir: Path, *extra: str) -> list[str]:
@@ -70,15 +65,15 @@ def assert_close_weights(a: Path, b: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def ddp_run(curated, tmp_path_factory) -> Path:
+def ddp_run(curated_synthetic, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ddp") / "run"
-    process = torchrun(curated, out)
+    process = torchrun(curated_synthetic, out)
     output, _ = process.communicate(timeout=300)
     assert process.returncode == 0, output
     return out
 
 
-def test_two_ranks_train_together_like_one_process_with_two_micro_batches(curated, ddp_run, tmp_path):
+def test_two_ranks_train_together_like_one_process_with_two_micro_batches(curated_synthetic, ddp_run, tmp_path):
     history = read_metrics(ddp_run / "metrics.jsonl")
     run = next(r for r in history if r["kind"] == "run")
     assert (run["launcher"], run["world_size"]) == ("torchrun", 2)
@@ -92,7 +87,7 @@ def test_two_ranks_train_together_like_one_process_with_two_micro_batches(curate
     assert np.mean([losses[s] for s in steps[-3:]]) < np.mean([losses[s] for s in steps[:3]])
 
     single = tmp_path / "single"
-    result = train(load_config(TINY, overrides(curated, single, "loop.micro_batches=2")))
+    result = train(load_config(TINY, overrides(curated_synthetic, single, "loop.micro_batches=2")))
     assert result.status == "finished" and result.local_tokens == sum(stop["rank_tokens"])
     assert_close_curves(train_losses(single), losses)
     assert_close_weights(single, ddp_run)
@@ -115,9 +110,9 @@ def worker_pids(launcher: int) -> dict[int, int]:
     return workers
 
 
-def test_a_signal_to_one_rank_stops_all_ranks_at_one_step(curated, ddp_run, tmp_path):
+def test_a_signal_to_one_rank_stops_all_ranks_at_one_step(curated_synthetic, ddp_run, tmp_path):
     out = tmp_path / "run"
-    process = torchrun(curated, out)
+    process = torchrun(curated_synthetic, out)
     deadline = time.monotonic() + 180
     while not any(r["kind"] == "train" and r["step"] >= 2 for r in records(out)):
         assert process.poll() is None and time.monotonic() < deadline, process.stdout.read()
@@ -135,7 +130,7 @@ def test_a_signal_to_one_rank_stops_all_ranks_at_one_step(curated, ddp_run, tmp_
     assert output.count("SIGUSR1 received") == 1  # printed by rank 0
 
     # The same plan continues in one process with two micro-batches per step.
-    resumed = train(load_config(TINY, overrides(curated, out, "loop.micro_batches=2")), resume="auto")
+    resumed = train(load_config(TINY, overrides(curated_synthetic, out, "loop.micro_batches=2")), resume="auto")
     assert resumed.status == "finished" and resumed.local_steps == STEPS - stop["step"]
     assert_close_curves(train_losses(out), train_losses(ddp_run))
     assert_close_weights(out, ddp_run)
