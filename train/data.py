@@ -38,6 +38,7 @@ import pyarrow.parquet as pq
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from curate.archive import ArchiveError, Sample, SampleReader, decode_sample, manifest_path, read_tables
+from rap_model import seeding
 from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, pack_samples
 
 from .errors import TrainDataError, check
@@ -230,7 +231,7 @@ class DatasetMixture:
             if count == 0:
                 continue
             copies, rest = divmod(count, len(members))
-            rng = np.random.default_rng([self.seed, _MIXTURE_STREAM, int(epoch), source])
+            rng = seeding.rng(self.seed, _MIXTURE_STREAM, int(epoch), source)
             drawn += [np.tile(members, copies), np.sort(rng.choice(members, size=rest, replace=False))]
         return np.concatenate(drawn)
 
@@ -340,7 +341,7 @@ class ManifestDataset(Dataset):
     def load(self, request: LoadRequest) -> CanonicalSample:
         """Read, crop and canonicalize one sample (train mode: random rotations and scale jitter)."""
         stored = self.open(request.sample)
-        rng = np.random.default_rng([self.seed, _AUGMENT_STREAM, request.epoch, request.sample, request.draw])
+        rng = seeding.rng(self.seed, _AUGMENT_STREAM, request.epoch, request.sample, request.draw)
         keypoints, features = _views(stored, request.crop_tokens, rng)
         try:
             return canonicalize(keypoints, features, stored.poses, train=self.train, config=self.canonical, rng=rng)

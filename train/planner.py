@@ -37,6 +37,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from rap_model import seeding
 from rap_model.config_io import check_choices
 
 from .errors import TrainConfigError, check
@@ -228,7 +229,7 @@ class TokenBudgetPlanner:
         tokens = np.where(croppable, max_tokens, tokens)
         cost = self.cost_model(tokens, sum_sq)
 
-        rng = np.random.default_rng([self.seed, _PLAN_STREAM, epoch])
+        rng = seeding.rng(self.seed, _PLAN_STREAM, epoch)
         order = np.flatnonzero(keep)[rng.permutation(int(keep.sum()))]
         groups, dropped = _pack(tokens[order], cost[order], self.world_size, max_tokens, self.config.lookahead)
 

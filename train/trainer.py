@@ -43,11 +43,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import torch
 from torch.nn.parallel import DistributedDataParallel
 
-from rap_model import __version__
+from rap_model import __version__, seeding
 from rap_model.attention import resolve_backend
 from rap_model.checkpoint import CheckpointError, load_state_dict_strict
 from rap_model.flow import flow_matching_step
@@ -113,7 +112,7 @@ class Trainer:
         self.val_index = SampleIndex.from_manifests(manifests, split="val")
         self.val_dataset = ManifestDataset(self.val_index, train=False, canonical=config.canonical, seed=config.seed,
                                            on_bad_sample="fail", verify_checksums=config.data.verify_checksums)
-        self.val_order = np.random.default_rng([config.seed, _VAL_ORDER_STREAM]).permutation(len(self.val_index))
+        self.val_order = seeding.rng(config.seed, _VAL_ORDER_STREAM).permutation(len(self.val_index))
 
         # Model: the descriptor comes from the data; the initial weights from the seed (DDP then
         # broadcasts rank 0's anyway). Training draws nothing else from the global generators.
@@ -202,7 +201,7 @@ class Trainer:
         loss_sum = torch.zeros((), dtype=torch.float64, device=dist.device)
         for m, (virtual_rank, batch) in enumerate(zip(self.virtual_ranks, batches)):
             batch = batch.to(dist.device, non_blocking=True)
-            generator = torch.Generator().manual_seed(_step_seed(config.seed, plan.epoch, step, virtual_rank))
+            generator = torch.Generator().manual_seed(seeding.int_seed(config.seed, _STEP_STREAM, plan.epoch, step, virtual_rank))
             last = m == len(batches) - 1
             sync = contextlib.nullcontext() if last or not dist.enabled else self.train_model.no_sync()
             with sync:
@@ -378,6 +377,3 @@ class Trainer:
             print(f"rap-train: {message}", flush=True)
 
 
-def _step_seed(seed: int, epoch: int, step: int, virtual_rank: int) -> int:
-    state = np.random.SeedSequence([seed, _STEP_STREAM, epoch, step, virtual_rank]).generate_state(1, np.uint64)
-    return int(state[0] >> 1)

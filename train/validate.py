@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from curate.archive import ArchiveError, Sample
+from rap_model import seeding
 from rap_model.canonical import CanonicalConfig, CanonicalSample, canonicalize, lift_poses, pack_samples
 from rap_model.flow import TimeSampler, flow_matching_step
 from rap_model.metrics import DEFAULT_THRESHOLDS, bbox_longest_axis, registered_cloud, relative_pose_errors, valid_edges
@@ -204,12 +205,10 @@ def _batches(batches: list, open_sample: Callable[[int], Sample], canonical: Can
     for b, batch_ids in _mine(batches, dist):
         batch, skipped = _open(batch_ids, open_sample, canonical)
         packed = pack_samples([item.canonical for item in batch]).to(dist.device) if batch else None
-        yield batch, packed, torch.Generator().manual_seed(_seed(seed, stream, b)), skipped
+        yield batch, packed, torch.Generator().manual_seed(seeding.int_seed(seed, _VALIDATION_STREAM, stream, b)), skipped
 
 
 def _mine(batches: list, dist: Distributed):
     return ((b, batch) for b, batch in enumerate(batches) if b % dist.world_size == dist.rank)
 
 
-def _seed(seed: int, stream: int, batch: int) -> int:
-    return int(np.random.SeedSequence([seed, _VALIDATION_STREAM, stream, batch]).generate_state(1, np.uint64)[0] >> 1)
