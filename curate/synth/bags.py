@@ -1,4 +1,5 @@
 """The synthetic recording as a robot would log it: ROS1 bag, ROS2 bag (sqlite3 or mcap storage), bare MCAP.
+(A little over 350 lines: 40 of them are this docstring, the contract the bag tests check.)
 
 One synthetic sequence (curate.synth.lidar: the same scene, trajectory and per-frame noise as write_synthetic
 with the same seed) becomes one recording with these topics:
