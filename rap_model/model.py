@@ -85,8 +85,8 @@ def _config(name: str, depth: int, dim: int, heads: int) -> ModelConfig:
 MODEL_CONFIGS: dict[str, ModelConfig] = {
     config.name: config
     for config in (
-        _config("rap_10", depth=10, dim=512, heads=8),  # the released RAP model
-        _config("rap_12", depth=12, dim=512, heads=8),
+        _config("rap_10", depth=10, dim=512, heads=8),  # RAP v1.0, and v1.1 "S" (rap_model_10.ckpt)
+        _config("rap_12", depth=12, dim=512, heads=8),  # RAP v1.1 "M" (rap_model_12.ckpt), its default
         _config("rap_16", depth=16, dim=512, heads=8),
         _config("small", depth=4, dim=256, heads=4),
         _config("tiny", depth=2, dim=64, heads=4),

@@ -13,7 +13,7 @@ configures and validating its own values (defaults = the paper's setting):
     loop        LoopConfig (below: the trainer's own settings)
     validation  train.validate.ValidationConfig (the sampler's rap_model.sampling.SamplerConfig + counts)
 
-and the top-level `seed`, `out_dir`, `device`. Override values are parsed as YAML
+and the top-level `seed`, `out_dir`, `device`, `init_from` (fine-tuning: the initial weights). Override values are parsed as YAML
 (`loop.max_steps=20`, `optim.ema_decay=null`, `data.manifests=[{path: out/manifest.parquet, weight: 1}]`).
 Relative paths are taken relative to the working directory the run starts in.
 
@@ -111,9 +111,15 @@ class TrainConfig:
     seed: int = 0
     out_dir: str = "runs/default"
     device: Device = "auto"  # auto: CUDA when available
+    # Fine-tuning: start a new run from the model weights (EMA where present) of any checkpoint form
+    # rap_model.checkpoint reads (RAP's released files, RAP/Lightning training checkpoints, exports and
+    # rap-train checkpoints); optimizer and schedule start afresh. --resume continues a run instead.
+    init_from: str | None = None
 
     def __post_init__(self):
         check(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        check(self.init_from is None or Path(self.init_from).exists(), "init_from",
+              f"no such checkpoint file or folder: {self.init_from}")
 
     def to_dict(self) -> dict:
         """Plain YAML/JSON-serialisable values (tuples as lists); `config_from_dict` reads it back."""

@@ -49,7 +49,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from rap_model import __version__
 from rap_model.attention import resolve_backend
-from rap_model.checkpoint import CheckpointError, load_state_dict_strict
+from rap_model.checkpoint import CheckpointError, check_architecture, load_state_dict_strict, read_weights
 from rap_model.flow import flow_matching_step
 from rap_model.model import build_model
 
@@ -120,6 +120,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.model = build_model(config.model.name, descriptor_dim=self.index.descriptor_dim,
                                  descriptor_name=self.index.descriptor_name, **config.model.overrides)
+        self.init_info = self._init_weights(config.init_from) if config.init_from else None
         self.model.attention_backend = config.model.attention_backend
         self.model.cuda_bf16 = config.model.cuda_bf16
         self.model.set_activation_checkpointing(config.model.activation_checkpointing)
@@ -159,6 +160,23 @@ class Trainer:
         self.log = RunLog(self.out_dir, enabled=dist.is_main, tensorboard=loop.tensorboard)
         self.say(self.mixture.summary())
         self.say(self.optimizers.groups.summary())
+        if self.init_info is not None:
+            self.say(f"initialised from {config.init_from} ({self.init_info['form']}, {self.init_info['weights']} "
+                     f"weights of step {self.init_info['step']}); new optimizer and schedule")
+            self.log.record("init_from", 0, {"path": config.init_from, **self.init_info})
+
+    def _init_weights(self, path: str) -> dict:
+        """Load the model weights (EMA where present) of any checkpoint form rap_model reads; the
+        architecture, descriptor dimension included, must be the run's: never a partial load."""
+        imported = read_weights(path, ema=True)
+        check_architecture(imported.config, self.model.config, path)
+        found, wanted = imported.config.descriptor_name, self.model.config.descriptor_name
+        if "unknown" not in (found, wanted) and found != wanted:
+            raise CheckpointError(f"{path}: trained on descriptor {found!r} ({imported.config.descriptor_dim}-d) "
+                                  f"but the data has {wanted!r}; curate with the checkpoint's descriptor")
+        load_state_dict_strict(self.model, imported.state_dict, path)
+        return {"form": imported.form, "weights": imported.weights, "step": imported.metadata.get("step"),
+                "ignored": imported.ignored}
 
     # ----------------------------------------------------------------------------------------------
     # Epochs and steps (train.loop.run says when each is called)
