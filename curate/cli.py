@@ -10,6 +10,8 @@
                  [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth/bags.py)
     curate inspect OUT [--key KEY]
     curate merge OUT TASK_DIR... (one manifest over the folders of SLURM array tasks; see slurm/README.md)
+    curate export OUT --format rap-folder|rap-hdf5 --to DIR [--frame world|view]  (RAP's data layout)
+    curate --source rap --root DIR --out OUT   (a RAP data root read back as a curated dataset)
 """
 
 from __future__ import annotations
@@ -232,6 +234,11 @@ def run_inspect(argv: list[str]) -> int:
     return 0
 
 
+def _asks_for_rap_source(argv: list[str]) -> bool:
+    from .rap_format import is_rap_source
+    return is_rap_source(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -239,6 +246,12 @@ def main(argv: list[str] | None = None) -> int:
             return run_synth(argv[1:])
         if argv and argv[0] == "inspect":
             return run_inspect(argv[1:])
+        if argv and argv[0] == "export":  # curated samples -> RAP's training-data layout (curate/rap_format.py)
+            from .rap_format import export_main
+            return export_main(argv[1:])
+        if _asks_for_rap_source(argv):  # a RAP data root holds samples already: no frames to search
+            from .rap_format import import_main
+            return import_main(argv)
         if argv and argv[0] == "merge":
             from .archive.merge import merge_main
 
