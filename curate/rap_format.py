@@ -409,8 +409,9 @@ def _import_fragments(data_root, out, writers, names, descriptors, dataset, desc
         members = encode_sample(key, sample_meta, np.stack(poses), view_sizes, np.concatenate(views),
                                 np.concatenate(features))
         row = sample_row(split=fragment.split, dataset=name, sequence=sequence, kind=kind, view_sizes=view_sizes,
-                         overlap=overlap, descriptor=descriptor_name, descriptor_dim=int(features[0].shape[1]))
-        if "descriptor_id" in meta:
+                         overlap=overlap, descriptor=descriptor_name, descriptor_dim=int(features[0].shape[1]),
+                         sum_sq_view_tokens=int((view_sizes.astype(np.int64) ** 2).sum()))
+        if "descriptor_id" in meta:  # as curate writes it (curate/tasks.py), so training sees one descriptor
             row["descriptor_id"] = meta["descriptor_id"]
         prefix = "".join(c if c.isalnum() or c in "_-" else "-" for c in f"{name}-{sequence}-{kind}")
         if prefix not in writers:

@@ -106,6 +106,13 @@ def test_round_trip_folder(curated_synthetic, samples, tmp_path):
     back = tmp_path / "back"
     assert curate_main(["--source", "rap", "--root", str(root), "--out", str(back), "--no-progress"]) == 0
     _assert_same(back, samples, atol=2e-5)  # world-frame parts: float32 keypoints through float64 world coordinates
+    # The imported folder is a training dataset like any curated one (and mixes with its source: one descriptor).
+    from train.cli import train_main
+
+    repo = Path(__file__).resolve().parents[2]
+    assert train_main(["--config", str(repo / "configs" / "tiny.yaml"),
+                       f"data.manifests=[{{path: {back}}}, {{path: {curated_synthetic}}}]", f"out_dir={tmp_path / 'run'}",
+                       "loop.max_steps=1", "loop.tensorboard=false", "data.max_tokens=1200", "loop.val_every=0"]) == 0
 
 
 def test_foreign_rap_root_without_our_metadata(curated_synthetic, samples, tmp_path):
