@@ -8,7 +8,6 @@ import random
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from rap_model.checkpoint import load_checkpoint
