@@ -155,3 +155,17 @@ def test_released_layout_gets_rap_sizes_from_shapes(tmp_path):
     assert imported.form == "rap" and imported.config.depth == 12 and imported.config.descriptor_dim == 32
     assert imported.config.descriptor_name == "minispinnet"
     assert collections.Counter(k.split(".")[0] for k in imported.state_dict)["transformer_layers"] > 0
+
+
+def test_omegaconf_hyper_parameters_are_refused_by_name(tmp_path, monkeypatch):
+    """Lightning stores Hydra configs as OmegaConf objects; they are not data types, so they are refused, named."""
+    for name in ("omegaconf", "omegaconf.dictconfig"):
+        monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
+    DictConfig = type("DictConfig", (dict,), {"__module__": "omegaconf.dictconfig"})
+    sys.modules["omegaconf.dictconfig"].DictConfig = DictConfig
+    model = build_model("tiny")
+    path = tmp_path / "hydra.ckpt"
+    torch.save({"epoch": 0, "state_dict": {"flow_model." + k: v for k, v in model.state_dict().items()},
+                "hyper_parameters": DictConfig(lr=1.0)}, path)
+    with pytest.raises(CheckpointError, match=r"names 'omegaconf\.dictconfig\.DictConfig'"):
+        read_weights(path)
