@@ -182,8 +182,9 @@ _LOADER = None
 
 
 def load_yaml(text: str):
-    """YAML with the 1.2 booleans: only true/false are booleans, so `deskew.mode=off` or `mode: on` stay the
-    strings a config means (PyYAML alone follows YAML 1.1, where on/off/yes/no are booleans too)."""
+    """YAML with the 1.2 booleans and floats: only true/false are booleans, so `deskew.mode=off` or `mode: on`
+    stay the strings a config means, and `optim.matrix_lr=5e-4` is a number (PyYAML alone follows YAML 1.1,
+    where on/off/yes/no are booleans and 5e-4 is a string)."""
     global _LOADER
     import re
 
@@ -198,6 +199,10 @@ def load_yaml(text: str):
         Loader.yaml_implicit_resolvers = {first: [(tag, rx) for tag, rx in resolvers if tag != bool_tag]
                                           for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
         Loader.add_implicit_resolver(bool_tag, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
+        # YAML 1.2 floats such as 5e-4 and 1.5e3, which YAML 1.1 reads as strings (integers still match first).
+        Loader.add_implicit_resolver("tag:yaml.org,2002:float",
+                                     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?$"),
+                                     list("-+0123456789."))
         _LOADER = Loader
     return yaml.load(text, Loader=_LOADER)
 

@@ -89,3 +89,13 @@ def test_importing_rap_model_and_its_config_loader_stays_light():
             "sys.exit(sorted(m for m in ('yaml', 'torch') if m in sys.modules) or None)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+def test_values_follow_yaml_1_2():
+    """`deskew.mode=off` stays a string and `optim.matrix_lr=5e-4` is a number (YAML 1.1 has them the other way)."""
+    from rap_model.config_io import apply_overrides, load_yaml
+
+    assert load_yaml("a: off\nb: yes\nc: true\nd: 5e-4\ne: 1.5e3\nf: 12\ng: v1.2") == {
+        "a": "off", "b": "yes", "c": True, "d": 5e-4, "e": 1500.0, "f": 12, "g": "v1.2"}
+    assert apply_overrides({}, ["optim.matrix_lr=5e-4", "deskew.mode=off"]) == {
+        "optim": {"matrix_lr": 5e-4}, "deskew": {"mode": "off"}}
