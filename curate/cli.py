@@ -39,7 +39,8 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None,
                    help="dataset name recorded in the samples and their keys (default: the --dataset preset's)")
     p.add_argument("--source", default=None,
-                   help="recording reader when it differs from the dataset preset's: kitti | folder | rosbag | mcap")
+                   help="recording reader when it differs from the dataset preset's: kitti | folder | rosbag | mcap | "
+                        "tum | redwood | 3dmatch-rgbd | scannet | modelnet")
     p.add_argument("--root", required=True, type=Path,
                    help="recording root (KITTI: the dataset/ folder; folder: one folder of scans or a folder of them)")
     p.add_argument("--out", required=True, type=Path, help="output folder (shards, manifest, report)")
@@ -88,8 +89,11 @@ def add_source_options(p: argparse.ArgumentParser) -> None:
     for options, names in groups.items():
         group = p.add_argument_group(f"--source {' | '.join(names)}")
         for option in options:
+            extra = {"nargs": option.nargs} if option.nargs else {}
+            if option.type is not None:
+                extra["type"] = option.type
             group.add_argument(option.flag, dest=_dest(option), default=None, choices=option.choices, help=option.help,
-                               metavar=None if option.choices else option.key.upper())
+                               metavar=None if option.choices else option.key.upper(), **extra)
 
 
 def synth_parser() -> argparse.ArgumentParser:

@@ -19,10 +19,13 @@ from .errors import CurationError
 
 KINDS = ("scan", "submap")
 LAYOUTS = ("kitti", "folder", "rosbag", "mcap")
+# Depth cameras and objects (curate.sources.depth and the layouts beside it).
+DEPTH_LAYOUTS = ("tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet")
+UP_RULES = ("auto", "x", "y", "z", "-x", "-y", "-z")  # curate.sources.depth.UP_RULES
 POSE_SOURCES = ("auto", "tf", "topic", "file", "kiss-icp")
 TIME_UNITS = ("auto", "s", "ms", "us", "ns")
 # The keys of a preset's `recording:` mapping that are config defaults; the others document the dataset.
-PRESET_RECORDING_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic")
+PRESET_RECORDING_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic", "up", "max_depth", "depth_scale")
 
 
 @dataclass
@@ -78,6 +81,12 @@ class RecordingConfig:
     point_time_unit: str = "auto"  # auto | s | ms | us | ns
     point_time_field: str | None = None  # None: the first of t, time, timestamp, time_stamp, offset_time
     odometry_max_range: float = 100.0  # poses "kiss-icp": kiss-icp's max_range (its voxel is max_range / 100)
+    # Depth cameras (curate.sources.depth): None takes the layout's own value.
+    intrinsics: list[float] | None = None  # fx fy cx cy [px]
+    depth_scale: float | None = None  # raw depth value / depth_scale = metres
+    max_depth: float | None = None  # metres; farther depth is dropped (None: none dropped)
+    up: str = "auto"  # the world's up: auto (mean of the cameras' -y axes) | x | y | z | -x | -y | -z
+    object_points: int = 10000  # modelnet: points sampled on each mesh's surface
 
 
 @dataclass
@@ -163,6 +172,8 @@ def preset_overrides(dataset: str, kind: str) -> dict:
     split = {k: entry[k] for k in ("validation", "validation_fraction") if k in entry}
     if split:
         out["split"] = split
+    if entry.get("keyframes"):  # e.g. the indoor thresholds of the depth-camera presets
+        out["keyframes"] = dict(entry["keyframes"])
     if entry.get("deskewed"):
         out["deskew"] = {"mode": "off"}
     recording = {k: v for k, v in (entry.get("recording") or {}).items() if k in PRESET_RECORDING_KEYS}
@@ -219,7 +230,10 @@ def validate(c: CurateConfig) -> None:
         (c.kind != "scan" or s.f_max == 1, f"search.f_max is {s.f_max} but scan samples have one keyframe per view (f_max = 1)"),
         (c.deskew.mode in ("auto", "on", "off"), "deskew.mode must be auto, on or off"),
         (s.proposal in ("local", "uniform"), "search.proposal must be local or uniform"),
-        (c.recording.source in (None, *LAYOUTS), f"recording.source must be one of {', '.join(LAYOUTS)}"),
+        (c.recording.source in (None, *LAYOUTS, *DEPTH_LAYOUTS),
+         f"recording.source must be one of {', '.join((*LAYOUTS, *DEPTH_LAYOUTS))}"),
+        (c.recording.up in UP_RULES, f"recording.up must be one of {', '.join(UP_RULES)}"),
+        (c.recording.object_points >= 100, "recording.object_points must be at least 100"),
         (c.recording.poses in POSE_SOURCES, f"recording.poses must be one of {', '.join(POSE_SOURCES)}"),
         (c.recording.point_time_unit in TIME_UNITS, f"recording.point_time_unit must be one of {', '.join(TIME_UNITS)}"),
         (c.output.shard_max_samples >= 1, "output.shard_max_samples must be at least 1"),

@@ -93,8 +93,9 @@ def sample_key(dataset: str, sequence: str, kind: str, index: int) -> str:
     return f"{dataset}_{sequence}_{kind}_{index:06d}".replace(".", "-")
 
 
-def split_of(key: str, sequence: str, config: CurateConfig) -> str:
-    if sequence in config.split.validation:
+def split_of(key: str, sequence: str, config: CurateConfig, held_out: bool = False) -> str:
+    """held_out: the source says the sequence belongs to a test split (ModelNet40's official test objects)."""
+    if held_out or sequence in config.split.validation:
         return "val"
     if config.split.validation_fraction > 0:
         return "val" if zlib.crc32(key.encode()) / 2**32 < config.split.validation_fraction else "train"
@@ -215,13 +216,16 @@ class CurationPipeline:
         self.out.shards.mkdir(parents=True, exist_ok=True)
         done_keys, next_shard = resume_point(scan_completed(self.out.shards, prefix, fingerprint=config.fingerprint()))
         meta_base = self.sample_meta(spec, source, config)
+        held_out = bool(getattr(source, "held_out", False))
+        frame_name = getattr(source, "frame_name", None)  # the source's own name of a frame (its file), if it has one
         tasks = []
         for index, sample in enumerate(result.samples):
             key = sample_key(spec.dataset, spec.sequence, kind, index)
             if key not in done_keys:
                 intervals = [[int(f) for f in keyframes.indices[s:s + n]] for s, n in sample.intervals]
+                names = None if frame_name is None else [[frame_name(f) for f in view] for view in intervals]
                 tasks.append(SampleTask(key, index, intervals, sample.overlap, config, str(keyframes.store.directory),
-                                        meta_base, split_of(key, spec.sequence, config)))
+                                        meta_base, split_of(key, spec.sequence, config, held_out), names))
         with ShardWriter(self.out.shards, prefix, config.output.shard_max_samples, config.output.shard_max_bytes,
                          start_index=next_shard, fingerprint=config.fingerprint()) as writer:
             for built in self.pool.map(build_sample, tasks, f"{spec.sequence} {kind} samples"):

@@ -114,6 +114,7 @@ class SampleTask:
     store_dir: str
     meta_base: dict  # what every sample of the (sequence, kind) shares
     split: str
+    frame_names: list | None = None  # per view, its frames' names in the source (file names), where it has them
 
 
 @dataclass
@@ -152,6 +153,8 @@ def build_sample(task: SampleTask) -> SampleResult:
         features.append(view_features)
         dense.append(view_points)
         views_meta.append({"frames": [int(f) for f in frames], "reference_frame": int(reference)})
+        if task.frame_names is not None:
+            views_meta[-1]["frame_names"] = list(task.frame_names[view_index])
     with timer("encode"):
         sizes = np.array([len(k) for k in keypoints], np.int32)
         meta = dict(meta_base, key=task.key, split=task.split, views=views_meta, overlap=task.overlap.round(6).tolist())

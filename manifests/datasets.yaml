@@ -10,8 +10,12 @@
 #
 # `recording:` (the eleven LiDAR datasets beyond KITTI, which curate reads natively): the form a dataset is
 # distributed in and how curate reads it. Keys:
-#   source          the `curate --source` that reads the distributed form as it is: rosbag | mcap | folder | kitti;
-#                   absent where a conversion is needed first (the entry's comment says which)
+#   source          the `curate --source` that reads the distributed form as it is: rosbag | mcap | folder | kitti |
+#                   tum | redwood | 3dmatch-rgbd | scannet | modelnet; absent where a conversion is needed first or
+#                   nothing reads it yet (the entry's comment says which)
+#   up              depth cameras: the world's up axis (x, y, z, -x, -y, -z) or auto = mean of the cameras' -y axes
+#   max_depth       depth cameras: depth beyond this many metres is dropped
+#   depth_scale     depth cameras: raw depth value / depth_scale = metres (absent: the layout's own)
 #   topic           the PointCloud2 topic of the dataset's recordings
 #   lidar_frame     the clouds' TF frame
 #   base_frame      the fixed frame of the dataset's /tf or odometry
@@ -19,8 +23,9 @@
 #   distributed_as  what is downloaded (free text)
 #   poses_file      the ground-truth trajectory file(s) and their format
 #   reference       the page where these facts are stated (further sources in the entry's comments)
-# source, topic, lidar_frame, base_frame and pose_topic are set only where the dataset defines them and become
-# curate's `recording:` config defaults (curate.config.PRESET_RECORDING_KEYS); the others are documentation.
+# source, topic, lidar_frame, base_frame, pose_topic, up, max_depth and depth_scale are set only where the dataset
+# defines them and become curate's `recording:` config defaults (curate.config.PRESET_RECORDING_KEYS); the others
+# are documentation. `keyframes:` (depth cameras and objects) sets the keyframe thresholds of the preset.
 
 kitti:
   scenario: "Germany; urban & highway"
@@ -170,25 +175,69 @@ kitti_carla:
 3dmatch:
   scenario: "USA; office & apartment"
   sensor: "Kinect, RealSense, etc."
+  keyframes: {min_distance: 0.1, min_rotation_deg: 10.0}   # indoor hand-held camera at 30 Hz
   scan:   {n_max: 2,  f_max: 1,   d_max: 10.0,  eps_overlap: 0.02,  alpha_s: 1.0,  v_d: 0.02, paper_samples: 7044, paper_clouds: 14088}
   submap: {n_max: 16, f_max: 10,  d_max: 10.0,  eps_overlap: 0.01,  alpha_s: 0.5,  v_d: 0.02, paper_samples: 3904, paper_clouds: 29314}
+  recording:
+    distributed_as: "RGB-D scenes (7-Scenes, SUN3D, ...) in one layout: SCENE/camera-intrinsics.txt, SCENE/seq-XX/frame-NNNNNN.{color.png,depth.png,pose.txt} (depth in mm, pose camera-to-world 4x4); also the fused fragments cloud_bin_N.ply + gt.log of the registration benchmark"
+    source: 3dmatch-rgbd
+    # The RGB-D frames are read as they are (`--source 3dmatch-rgbd --root SCENE`; 7-Scenes' own download has no
+    # camera-intrinsics.txt: --intrinsics 585 585 320 240). The fused fragments (cloud_bin_N.ply, gt.log) are
+    # not read yet (`--source fragments`, issue 13). 3DMatch's worlds are the first camera's: up auto.
+    max_depth: 6.0
+    up: auto
+    poses_file: "seq-XX/frame-NNNNNN.pose.txt: 4x4 camera-to-world, one file per frame"
+    reference: "https://3dmatch.cs.princeton.edu/ (RGB-D reconstruction datasets, data format)"
 scannet:
   scenario: "USA; office & apartment"
   sensor: Structure sensor
+  keyframes: {min_distance: 0.1, min_rotation_deg: 10.0}
   submap: {n_max: 24, f_max: 50,  d_max: 15.0,  eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.02, paper_samples: 10840, paper_clouds: 75299}
+  recording:
+    distributed_as: "per scene a .sens file (colour, depth, poses, intrinsics), plus meshes and annotations"
+    source: scannet
+    # Conversion: the official SensReader (ScanNet/SensReader/python/reader.py --export_depth_images
+    # --export_poses --export_intrinsics) writes depth/N.png (mm), pose/N.txt (4x4 camera-to-world; -inf rows
+    # where tracking failed: skipped and counted) and intrinsic/intrinsic_depth.txt; `--source scannet --root
+    # SCENE` reads that export. ScanNet's world is z-up (its meshes are gravity-aligned).
+    max_depth: 6.0
+    up: z
+    poses_file: "pose/N.txt: 4x4 camera-to-world per frame"
+    reference: "https://github.com/ScanNet/ScanNet/tree/master/SensReader/python"
 scannetpp:
   scenario: "Germany; office & apartment"
   sensor: "Faro, DSLR, iPhone"
   scan:   {n_max: 24, f_max: 1,   d_max: 15.0,  eps_overlap: 0.01,  alpha_s: 0.5,  v_d: 0.02, paper_samples: 9306, paper_clouds: 101743}
+  recording:
+    distributed_as: "per scene Faro laser scans (scans/), DSLR images with COLMAP poses, iPhone RGB-D video (iphone/rgb.mkv, depth.bin, pose_intrinsic_imu.json)"
+    # Not read yet: no ScanNet++ reader. The paper's 101,743 clouds for 9,306 scan samples suggest the iPhone
+    # depth frames (192x256 LiDAR depth in mm, poses camera-to-world in pose_intrinsic_imu.json); exporting them
+    # as depth/N.png + pose/N.txt + intrinsic/intrinsic_depth.txt would let --source scannet read them.
+    poses_file: "iphone/pose_intrinsic_imu.json (per frame camera-to-world pose and intrinsics); dslr/colmap/ for the DSLR images"
+    reference: "https://kaldir.vc.in.tum.de/scannetpp/documentation"
 nss:
   scenario: "USA; office & construction site"
   sensor: Matterport camera
   scan:   {n_max: 20, f_max: 1,   d_max: 30.0,  eps_overlap: 0.001, alpha_s: 0.2,  v_d: 0.05, paper_samples: 17275, paper_clouds: 72866}
+  recording:
+    distributed_as: "NSS (Sun et al. 2023): per building fused point-cloud fragments (.ply) with their ground-truth poses and pose-graph metadata"
+    # Not read yet: NSS gives fragments, not depth frames; the planned `--source fragments` (issue 13) reads
+    # cloud-per-fragment layouts with a pose per fragment.
+    poses_file: "per-fragment ground-truth poses in the dataset's metadata (not read yet)"
+    reference: "https://github.com/eduardohenriquearnold/NSS"
 modelnet40:
   scenario: "Synthetic; CAD"
   sensor: "-"
   # The paper gives no spatial or overlap thresholds for object-centric pairs ("-"): no limit.
+  # Every object is one sample of its two partial views (curate.sources.modelnet): keyframe thresholds 0
+  # (both views are keyframes) and n_min = n_max = 2. The official test split gives split "val".
+  keyframes: {min_distance: 0.0, min_rotation_deg: 0.0}
   scan:   {n_max: 2,  f_max: 1,   d_max: null,  eps_overlap: 0.0,   alpha_s: null, v_d: 0.01, paper_samples: 24616, paper_clouds: 49232}
+  recording:
+    distributed_as: "ModelNet40: CLASS/train|test/NAME.off triangle meshes (12,311 objects, 40 classes), unnormalised"
+    source: modelnet
+    poses_file: "none: each view's pose is the random rotation its points were turned by"
+    reference: "https://modelnet.cs.princeton.edu/"
 # The embedded synthetic recording (`curate synth`): KITTI's parameters, with per-point time.
 synthetic:
   scenario: "Procedural outdoor scene"
@@ -196,6 +245,21 @@ synthetic:
   validation: ["01"]
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25}
   submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25}
+# Generic depth-camera recordings (`curate --dataset rgbd --source tum | 3dmatch-rgbd | redwood | scannet`): 3DMatch's
+# scan and submap rows, indoor keyframe thresholds, in-sequence validation.
+rgbd:
+  scenario: "An indoor RGB-D sequence"
+  sensor: "depth camera"
+  validation_fraction: 0.1
+  keyframes: {min_distance: 0.1, min_rotation_deg: 10.0}
+  scan:   {n_max: 2,  f_max: 1,   d_max: 10.0,  eps_overlap: 0.02,  alpha_s: 1.0,  v_d: 0.02}
+  submap: {n_max: 16, f_max: 10,  d_max: 10.0,  eps_overlap: 0.01,  alpha_s: 0.5,  v_d: 0.02}
+  recording:
+    distributed_as: "a TUM RGB-D sequence, a Redwood / Open3D RGB-D folder, a 3DMatch / 7-Scenes scene or a ScanNet export (--source picks the layout)"
+    max_depth: 6.0
+    up: auto
+    poses_file: "the layout's own: TUM groundtruth.txt, Redwood .log, 3DMatch frame-NNNNNN.pose.txt, ScanNet pose/N.txt"
+    reference: "https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats"
 # A user's own folder of scans (`curate --dataset folder --root SCANS --poses FILE`: one folder of .pcd/.ply/.bin/.npy
 # clouds, or a folder of such folders, plus a KITTI, 4x4 or TUM poses file; curate.sources.folder): KITTI's
 # outdoor parameters, in-sequence validation as for datasets without benchmark sequences.

@@ -17,9 +17,10 @@ LIDAR_TABLE = (
     "kitti360", "apollo", "nuscenes", "mulran", "boreas", "oxford_spires",
     "vbr", "urbannav", "wildplace", "helipr", "kitti_carla",
 )
-CONFIG_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic")  # become curate config defaults
+CONFIG_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic",  # become curate config defaults
+               "up", "max_depth", "depth_scale")
 DOC_KEYS = ("distributed_as", "poses_file", "reference")  # documentation, required in every mapping
-SOURCES = ("rosbag", "mcap", "folder", "kitti")
+SOURCES = ("rosbag", "mcap", "folder", "kitti", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet")
 BAG_SOURCES = ("rosbag", "mcap")
 
 

@@ -5,12 +5,14 @@
 - "folder": FolderSource (ROOT, or each ROOT/SEQ/, a folder of clouds + a poses file);
 - "rosbag", "mcap": RecordingSource (ROS1 bags, ROS2 bag folders, bare MCAP; curate.sources.bags), read
   from the RecordingIndex its prepare step builds once per recording;
-- "synthetic": what `curate synth` wrote (curate.sources.synthetic).
+- "synthetic": what `curate synth` wrote (curate.sources.synthetic);
+- depth cameras (curate.sources.depth: back-projection, gravity): "tum", "redwood", "3dmatch-rgbd", "scannet";
+- "modelnet": ModelNet40 meshes as two partial views per object (curate.sources.modelnet).
 """
 
 from __future__ import annotations
 
-from . import folder, kitti, synthetic  # noqa: F401  (each registers its source type)
+from . import folder, kitti, modelnet, redwood, scannet, synthetic, threedmatch_rgbd, tum  # noqa: F401  (each registers its source type)
 from .bags import source as _bags  # noqa: F401
 from .folder import FolderSource
 from .kitti import KittiSource

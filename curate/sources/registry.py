@@ -33,6 +33,7 @@ class SourceSpec:
     point_time: bool = True  # False when deskewing is off: per-point time is not read
     recording: object | None = None  # curate.config.RecordingConfig, for the readers that use it
     index: str | None = None  # set by a prepare step: the saved index the workers open
+    seed: int = 0  # the run seed, set by a prepare step for readers that draw (modelnet's views)
 
     def open(self) -> FrameSource:
         return source_type(self.source_type).open(self)
@@ -54,6 +55,8 @@ class SourceOption:
     key: str
     help: str
     choices: tuple[str, ...] | None = None
+    nargs: int | None = None  # several values (e.g. --intrinsics fx fy cx cy)
+    type: Callable | None = None  # converts each value (e.g. float)
 
 
 @dataclass(frozen=True)
