@@ -253,7 +253,7 @@ class CurationPipeline:
                 "alpha_s": config.features.alpha_s,
                 "k_min": config.features.k_min,
                 "k_max": config.features.k_max,
-                "d_max": config.search.d_max,
+                "d_max": config.search.d_max if np.isfinite(config.search.d_max) else None,  # None: no limit (JSON has no inf)
                 "eps_overlap": config.search.eps_overlap,
                 "v_overlap": config.search.overlap_voxel(config.features.voxel_size),
                 "deskew": config.deskew.mode,

@@ -187,7 +187,7 @@ kitti_carla:
     max_depth: 6.0
     up: auto
     poses_file: "seq-XX/frame-NNNNNN.pose.txt: 4x4 camera-to-world, one file per frame"
-    reference: "https://3dmatch.cs.princeton.edu/ (RGB-D reconstruction datasets, data format)"
+    reference: "https://3dmatch.cs.princeton.edu/"
 scannet:
   scenario: "USA; office & apartment"
   sensor: Structure sensor

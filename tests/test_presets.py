@@ -20,6 +20,8 @@ LIDAR_TABLE = (
 CONFIG_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic",  # become curate config defaults
                "up", "max_depth", "depth_scale")
 DOC_KEYS = ("distributed_as", "poses_file", "reference")  # documentation, required in every mapping
+NUMBER_KEYS = ("max_depth", "depth_scale")  # depth cameras
+UP_RULES = ("auto", "x", "y", "z", "-x", "-y", "-z")
 SOURCES = ("rosbag", "mcap", "folder", "kitti", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet")
 BAG_SOURCES = ("rosbag", "mcap")
 
@@ -36,8 +38,14 @@ def recording_problems(name: str, recording) -> list[str]:
         if not isinstance(recording.get(key), str) or not recording[key].strip():
             problems.append(f"{name}: recording.{key} must be a non-empty string")
     for key in CONFIG_KEYS:
-        if key in recording and (not isinstance(recording[key], str) or not recording[key].strip()):
+        if key in NUMBER_KEYS:
+            value = recording.get(key)
+            if key in recording and (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0):
+                problems.append(f"{name}: recording.{key} must be a positive number when present")
+        elif key in recording and (not isinstance(recording[key], str) or not recording[key].strip()):
             problems.append(f"{name}: recording.{key} must be a non-empty string when present")
+    if "up" in recording and recording["up"] not in UP_RULES:
+        problems.append(f"{name}: recording.up {recording['up']!r} not one of {', '.join(UP_RULES)}")
     reference = recording.get("reference")
     if isinstance(reference, str) and (not reference.startswith(("http://", "https://")) or any(c.isspace() for c in reference)):
         problems.append(f"{name}: recording.reference {reference!r} is not an http(s) URL")
@@ -116,6 +124,8 @@ def test_header_comment_documents_every_key():
         ({"distributed_as": "x", "poses_file": "y", "reference": "https://e.org", "source": "folder", "topic": "/points"}, "not a bag source"),
         ({"distributed_as": "x", "poses_file": "y", "reference": "https://e.org", "source": "mcap", "topic": "/p", "pose_topic": "odom"}, "must start with '/'"),
         ({"distributed_as": "", "poses_file": "y", "reference": "https://e.org"}, "recording.distributed_as must be a non-empty string"),
+        ({"distributed_as": "x", "poses_file": "y", "reference": "https://e.org", "max_depth": "6"}, "recording.max_depth must be a positive number"),
+        ({"distributed_as": "x", "poses_file": "y", "reference": "https://e.org", "up": "up"}, "recording.up 'up' not one of"),
     ],
 )
 def test_bad_recordings_are_rejected(recording, expected):

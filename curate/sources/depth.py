@@ -95,7 +95,7 @@ class BackProjector:
             raise ValueError(f"depth image of {depth.dtype}, expected 16-bit raw values (uint16)")
         raw = depth.reshape(-1)
         keep = (raw - np.uint16(1)) < self._limit
-        z = raw[keep].astype(np.float32) * np.float32(1.0 / self.depth_scale)
+        z = raw[keep].astype(np.float32) / np.float32(self.depth_scale)  # division: 3000 / 1000 is exactly 3
         points = np.empty((len(z), 3), np.float32)
         np.multiply(self._x[keep], z, out=points[:, 0])
         np.multiply(self._y[keep], z, out=points[:, 1])
