@@ -21,7 +21,7 @@ KINDS = ("scan", "submap")
 LAYOUTS = ("kitti", "folder", "rosbag", "mcap")
 # Depth cameras and objects (curate.sources.depth and the layouts beside it).
 DEPTH_LAYOUTS = ("tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet")
-UP_RULES = ("auto", "x", "y", "z", "-x", "-y", "-z")  # curate.sources.depth.UP_RULES
+UP_RULES = ("auto", "floor", "x", "y", "z", "-x", "-y", "-z")  # curate.sources.depth.UP_RULES
 POSE_SOURCES = ("auto", "tf", "topic", "file", "kiss-icp")
 TIME_UNITS = ("auto", "s", "ms", "us", "ns")
 # The keys of a preset's `recording:` mapping that are config defaults; the others document the dataset.
@@ -85,7 +85,7 @@ class RecordingConfig:
     intrinsics: list[float] | None = None  # fx fy cx cy [px]
     depth_scale: float | None = None  # raw depth value / depth_scale = metres
     max_depth: float | None = None  # metres; farther depth is dropped (None: none dropped)
-    up: str = "auto"  # the world's up: auto (mean of the cameras' -y axes) | x | y | z | -x | -y | -z
+    up: str = "auto"  # the world's up: auto (mean of the cameras' -y axes) | floor (auto refined by the floor) | x | y | z | -x | -y | -z
     object_points: int = 10000  # modelnet: points sampled on each mesh's surface
 
 

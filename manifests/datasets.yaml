@@ -13,7 +13,8 @@
 #   source          the `curate --source` that reads the distributed form as it is: rosbag | mcap | folder | kitti |
 #                   tum | redwood | 3dmatch-rgbd | scannet | modelnet; absent where a conversion is needed first or
 #                   nothing reads it yet (the entry's comment says which)
-#   up              depth cameras: the world's up axis (x, y, z, -x, -y, -z) or auto = mean of the cameras' -y axes
+#   up              depth cameras: the world's up axis (x, y, z, -x, -y, -z), auto = mean of the cameras' -y axes, or
+#                   floor = auto refined by the fitted floor plane (curate.sources.depth)
 #   max_depth       depth cameras: depth beyond this many metres is dropped
 #   depth_scale     depth cameras: raw depth value / depth_scale = metres (absent: the layout's own)
 #   topic           the PointCloud2 topic of the dataset's recordings
@@ -183,9 +184,9 @@ kitti_carla:
     source: 3dmatch-rgbd
     # The RGB-D frames are read as they are (`--source 3dmatch-rgbd --root SCENE`; 7-Scenes' own download has no
     # camera-intrinsics.txt: --intrinsics 585 585 320 240). The fused fragments (cloud_bin_N.ply, gt.log) are
-    # not read yet (`--source fragments`, issue 13). 3DMatch's worlds are the first camera's: up auto.
+    # not read yet (`--source fragments`, issue 13). 3DMatch's worlds are the first camera's: up floor.
     max_depth: 6.0
-    up: auto
+    up: floor
     poses_file: "seq-XX/frame-NNNNNN.pose.txt: 4x4 camera-to-world, one file per frame"
     reference: "https://3dmatch.cs.princeton.edu/"
 scannet:
@@ -257,7 +258,7 @@ rgbd:
   recording:
     distributed_as: "a TUM RGB-D sequence, a Redwood / Open3D RGB-D folder, a 3DMatch / 7-Scenes scene or a ScanNet export (--source picks the layout)"
     max_depth: 6.0
-    up: auto
+    up: floor
     poses_file: "the layout's own: TUM groundtruth.txt, Redwood .log, 3DMatch frame-NNNNNN.pose.txt, ScanNet pose/N.txt"
     reference: "https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats"
 # A user's own folder of scans (`curate --dataset folder --root SCANS --poses FILE`: one folder of .pcd/.ply/.bin/.npy

@@ -210,9 +210,26 @@ def floor_angle_deg(source) -> float:
     return float(np.degrees(np.arccos(abs(best[1][2]))))
 
 
-def test_gravity_puts_the_redwood_floor_up():
-    source = open_source("rgbd", need(REDWOOD), "rgbd-redwood", source="redwood")
+@pytest.mark.parametrize("up", ["auto", "floor"])
+def test_gravity_puts_the_redwood_floor_up(up):
+    source = open_source("rgbd", need(REDWOOD), "rgbd-redwood", source="redwood",
+                         recording=RecordingConfig(up=up, max_depth=6.0))
     assert floor_angle_deg(source) < 5.0
+
+
+def test_floor_rule_levels_a_camera_looking_down(tmp_path):
+    write_tum(tmp_path / "slambook2")
+    angles = {}
+    for up in ("auto", "floor"):
+        source = open_source("rgbd", tmp_path / "slambook2", "slambook2", source="tum",
+                             recording=RecordingConfig(intrinsics=[518.0, 519.0, 325.5, 253.5], up=up, max_depth=6.0))
+        angles[up] = floor_angle_deg(source)
+    assert angles["floor"] < 5.0
+    assert angles["auto"] > 10.0  # the camera looks down by ~17 degrees: the mean -y axis is not up
+    assert source.gravity["floor"]["found"] and source.gravity["up_rule"] == "floor"
+    truth = slambook_poses()
+    for a in range(5):
+        np.testing.assert_allclose(relative(source.poses[0], source.poses[a]), relative(truth[0], truth[a]), atol=1e-6)
 
 
 # ------------------------------------------------------------------------------------------ TUM
@@ -282,11 +299,11 @@ def test_curate_tum_sequence(tmp_path):
     samples = read_samples(out)
     kinds = [s.meta["kind"] for s in samples]
     assert kinds.count("scan") >= 2 and kinds.count("submap") >= 1
-    recording = RecordingConfig(intrinsics=[518.0, 519.0, 325.5, 253.5], max_depth=6.0)
+    recording = RecordingConfig(intrinsics=[518.0, 519.0, 325.5, 253.5], max_depth=6.0, up="floor")
     source = open_source("rgbd", tmp_path / "slambook2", "slambook2", source="tum", recording=recording)
     check_samples(samples, source, slambook_poses(), voxel=0.02)
     meta = samples[0].meta["source"]
-    assert meta["layout"] == "tum" and meta["gravity"]["up_rule"] == "auto" and meta["max_depth"] == 6.0
+    assert meta["layout"] == "tum" and meta["gravity"]["up_rule"] == "floor" and meta["max_depth"] == 6.0
     assert meta["dropped"] == {"outside_trajectory": 1}
     np.testing.assert_allclose(samples[0].poses[0], source.poses[samples[0].meta["views"][0]["reference_frame"]])
 

@@ -10,7 +10,11 @@
 - Gravity: a depth camera's world is arbitrary (often the first camera frame, y down). The up rule
   (`recording.up`) names the world's up direction: a known axis ("x", "y", "z", "-x", "-y", "-z") or
   "auto", the mean of the cameras' -y axes in the world (up for a hand-held or robot-mounted camera,
-  whose image rows run downwards). One rotation R_up (the smallest turning that direction onto +z) is
+  whose image rows run downwards), or "floor": auto refined by the floor, the plane (normal within 30 degrees of
+  auto's up) with the most points on it and almost none below it, fitted to the points of up to 8 frames
+  (deterministic RANSAC, then least squares; where no such plane exists, auto's up is kept and the record
+  says so). auto is as level as the camera was held on average; floor corrects a camera that looks down.
+  One rotation R_up (the smallest turning that direction onto +z) is
   applied to every pose, world <- R_up @ world: points stay in each camera's frame, relative poses stay
   exact, and R_up is recorded in describe()["gravity"] (so in every sample's meta.json `source`).
 """
@@ -31,7 +35,13 @@ UP_AXES = {
     "x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0),
     "-x": (-1.0, 0.0, 0.0), "-y": (0.0, -1.0, 0.0), "-z": (0.0, 0.0, -1.0),
 }
-UP_RULES = ("auto", *UP_AXES)
+UP_RULES = ("auto", "floor", *UP_AXES)
+FLOOR_FRAMES = 8  # frames (evenly spaced) whose points the floor is fitted to
+FLOOR_POINTS = 30000  # points of those frames used
+FLOOR_MAX_TILT_DEG = 30.0  # a floor candidate's normal lies within this of the auto up
+FLOOR_INLIER = 0.03  # m
+FLOOR_BELOW = 0.02  # a floor has at most this share of the points below it (a table top has the floor below)
+FLOOR_MIN_SHARE = 0.05  # and at least this share on it
 DEPTH_SUFFIXES = (".png", ".pgm")
 
 
@@ -223,13 +233,55 @@ def up_direction(rule: str, camera_poses: np.ndarray) -> np.ndarray:
     return np.array(UP_AXES[rule])
 
 
-def gravity_align(rule: str, camera_poses: np.ndarray) -> tuple[np.ndarray, dict]:
-    """(R_up @ poses, the record of it for describe())."""
-    up = up_direction(rule, camera_poses)
+def floor_normal(world: np.ndarray, approx_up: np.ndarray) -> tuple[np.ndarray | None, dict]:
+    """The floor's unit normal (towards approx_up) in world points (P, 3), or None; and what was found."""
+    generator = np.random.default_rng(0)  # the same in every process: the workers agree on the rotation
+    if len(world) > FLOOR_POINTS:
+        world = world[generator.choice(len(world), FLOOR_POINTS, replace=False)]
+    cos_tilt = np.cos(np.radians(FLOOR_MAX_TILT_DEG))
+    best = None
+    for _ in range(400):
+        a, b, c = world[generator.choice(len(world), 3, replace=False)]
+        normal = np.cross(b - a, c - a)
+        norm = np.linalg.norm(normal)
+        if norm < 1e-9:
+            continue
+        normal = normal / norm
+        if normal @ approx_up < 0:
+            normal = -normal
+        if normal @ approx_up < cos_tilt:
+            continue
+        height = (world - a) @ normal
+        on = np.abs(height) < FLOOR_INLIER
+        if on.mean() < FLOOR_MIN_SHARE or (height < -FLOOR_INLIER).mean() > FLOOR_BELOW:
+            continue
+        if best is None or on.sum() > best.sum():
+            best = on
+    if best is None:
+        return None, {"found": False, "points": int(len(world))}
+    inliers = world[best]
+    centred = inliers - inliers.mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
+    normal = normal if normal @ approx_up > 0 else -normal
+    angle = float(np.degrees(np.arccos(np.clip(normal @ approx_up, -1.0, 1.0))))
+    return normal, {"found": True, "points": int(len(world)), "floor_points": int(best.sum()),
+                    "angle_from_auto_deg": round(angle, 3)}
+
+
+def gravity_align(rule: str, camera_poses: np.ndarray, floor_points=None) -> tuple[np.ndarray, dict]:
+    """(R_up @ poses, the record of it for describe()). floor_points(): world points for the "floor" rule."""
+    up = up_direction("auto" if rule == "floor" else rule, camera_poses)
+    floor = None
+    if rule == "floor":
+        normal, floor = floor_normal(floor_points(), up)
+        if normal is not None:
+            up = normal
     r_up = np.eye(4)
     r_up[:3, :3] = rotation_onto_z(up)
     record = {"up_rule": rule, "up_in_source_world": up.round(9).tolist(), "rotation": r_up.round(12).tolist(),
               "applied": "world_from_camera <- rotation @ world_from_camera (points stay in each camera's frame)"}
+    if floor is not None:
+        record["floor"] = floor
     return r_up @ camera_poses, record
 
 
@@ -277,12 +329,25 @@ class DepthFrameSource(PosedFrames):
         if max_depth is not None and not max_depth > 0:
             raise CurationError(f"recording.max_depth must be positive, got {max_depth}")
         self.depth_scale, self.max_depth = float(depth_scale), max_depth
-        self._poses, self.gravity = gravity_align(up, np.asarray(camera_poses, np.float64))
+        self._project: BackProjector | None = None
+        camera_poses = np.asarray(camera_poses, np.float64)
+        self._poses, self.gravity = gravity_align(up, camera_poses, lambda: self._floor_points(camera_poses))
         self._poses.setflags(write=False)
         self._times = None if times is None else np.asarray(times, np.float64)
         self.extra, self.dropped = extra, dict(dropped or {})
-        self._project: BackProjector | None = None
 
+    def _floor_points(self, camera_poses: np.ndarray) -> np.ndarray:
+        """Points of up to FLOOR_FRAMES evenly spaced frames in the source's world (for the "floor" rule)."""
+        frames = np.unique(np.linspace(0, len(self.depth_files) - 1, min(FLOOR_FRAMES, len(self.depth_files))).astype(int))
+        parts = []
+        for index in frames:
+            points = self._points(int(index))[::7].astype(np.float64)
+            pose = camera_poses[index]
+            parts.append(points @ pose[:3, :3].T + pose[:3, 3])
+        world = np.concatenate(parts)
+        if len(world) < 3:
+            raise CurationError(f"{self.root}: recording.up floor: no depth in frames {frames.tolist()}")
+        return world
     @property
     def frame_names(self) -> list[str]:
         return [str(p.relative_to(self.root)) if p.is_relative_to(self.root) else p.name for p in self.depth_files]
@@ -291,8 +356,8 @@ class DepthFrameSource(PosedFrames):
         path = self.depth_files[index]
         return str(path.relative_to(self.root)) if path.is_relative_to(self.root) else path.name
 
-    def read(self, index: int) -> Frame:
-        self._check_index(index)
+    def _points(self, index: int) -> np.ndarray:
+        """Frame `index` back-projected; a bad depth image is a FrameError naming the sequence, frame and file."""
         path = self.depth_files[index]
         try:
             depth = read_depth(path)
@@ -302,8 +367,14 @@ class DepthFrameSource(PosedFrames):
         except (CurationError, ValueError) as e:
             text = str(e) if str(e).startswith(str(path)) else f"{path}: {e}"
             raise FrameError(f"sequence {self.sequence} frame {index}: {text}", self.sequence, index) from None
+        return points
+
+    def read(self, index: int) -> Frame:
+        self._check_index(index)
+        points = self._points(index)
         if len(points) == 0:
-            raise FrameError(f"sequence {self.sequence} frame {index}: {path}: no valid depth", self.sequence, index)
+            raise FrameError(f"sequence {self.sequence} frame {index}: {self.depth_files[index]}: no valid depth",
+                             self.sequence, index)
         time = float(self._times[index]) if self._times is not None else float("nan")
         return Frame(index=index, time=time, pose=self._poses[index].copy(), points=points, point_time=None)
 
@@ -379,7 +450,8 @@ def depth_options():
         SourceOption("--depth-scale", "depth_scale", "raw depth value / scale = metres (default: the layout's own)",
                      type=float),
         SourceOption("--max-depth", "max_depth", "drop depth beyond this many metres", type=float),
-        SourceOption("--up", "up", "the world's up axis, or auto = mean of the cameras' -y axes", choices=UP_RULES),
+        SourceOption("--up", "up", "the world's up axis, auto = mean of the cameras' -y axes, or floor = auto refined "
+                     "by the fitted floor", choices=UP_RULES),
     )
 
 
