@@ -93,7 +93,7 @@ def add_source_options(p: argparse.ArgumentParser) -> None:
             if option.type is not None:
                 extra["type"] = option.type
             group.add_argument(option.flag, dest=_dest(option), default=None, choices=option.choices, help=option.help,
-                               metavar=None if option.choices else option.key.upper(), **extra)
+                               metavar=option.metavar or (None if option.choices else option.key.upper()), **extra)
 
 
 def synth_parser() -> argparse.ArgumentParser:

@@ -528,3 +528,8 @@ def test_frame_errors_name_sequence_frame_and_file(tmp_path):
         source.read(3)
     assert error.value.frame == 3 and str(folder / "depth" / "00003.png") in str(error.value)
     assert json.dumps(source.describe())  # describe() is plain JSON for meta.json
+
+
+def test_scan_file_sources_name_their_frames(kitti_dataset):
+    source = open_source("kitti", kitti_dataset, "00")
+    assert [source.frame_name(i) for i in (0, 5)] == ["000000.bin", "000005.bin"]

@@ -12,7 +12,8 @@
 
 from __future__ import annotations
 
-from . import folder, kitti, modelnet, redwood, scannet, synthetic, threedmatch_rgbd, tum  # noqa: F401  (each registers its source type)
+# each registers its source type
+from . import folder, kitti, modelnet, redwood, scannet, synthetic, threedmatch_rgbd, tum  # noqa: F401
 from .bags import source as _bags  # noqa: F401
 from .folder import FolderSource
 from .kitti import KittiSource

@@ -43,6 +43,10 @@ class ScanFileSource(PosedFrames):
 
     scan_files: list[Path]
 
+    def frame_name(self, index: int) -> str:
+        """The frame's own name in the recording (its scan file's), for the samples' meta.json."""
+        return self.scan_files[index].name
+
     def _read_scan(self, index: int) -> Cloud:
         """The cloud of frame `index`; a bad file becomes a FrameError naming the sequence and frame."""
         self._check_index(index)

@@ -2,7 +2,8 @@
 
 - Back-projection (pinhole, no distortion): pixel (u, v) with raw value d > 0 becomes
   z = d / depth_scale [m], x = (u - cx) z / fx, y = (v - cy) z / fy, in the camera frame (x right,
-  y down, z forward). d = 0 (no depth) and d = 65535 (7-Scenes' invalid value) are dropped, and so is z > max_depth where a maximum is set.
+  y down, z forward). d = 0 (no depth) and d = 65535 (7-Scenes' invalid value) are dropped, and so is
+  z > max_depth where a maximum is set.
   Vectorised: the per-pixel ray factors are computed once per image size (BackProjector).
 - Depth images: 16-bit PNG (open3d) and binary PGM (P5, maxval > 255: 16-bit big-endian; a strict reader
   here, open3d reads no PGM). One-line errors name the file: missing, unreadable, not 16-bit, or of
@@ -446,7 +447,7 @@ def depth_options():
 
     return (
         SourceOption("--intrinsics", "intrinsics", "pinhole intrinsics fx fy cx cy [px] (default: the layout's own)",
-                     nargs=4, type=float),
+                     nargs=4, type=float, metavar=("FX", "FY", "CX", "CY")),
         SourceOption("--depth-scale", "depth_scale", "raw depth value / scale = metres (default: the layout's own)",
                      type=float),
         SourceOption("--max-depth", "max_depth", "drop depth beyond this many metres", type=float),

@@ -57,6 +57,7 @@ class SourceOption:
     choices: tuple[str, ...] | None = None
     nargs: int | None = None  # several values (e.g. --intrinsics fx fy cx cy)
     type: Callable | None = None  # converts each value (e.g. float)
+    metavar: str | tuple[str, ...] | None = None  # how --help names the value(s)
 
 
 @dataclass(frozen=True)
