@@ -307,7 +307,7 @@ class DepthFrameSource(PosedFrames):
     """Frames = depth images with camera-to-world poses, back-projected on read, gravity-aligned poses.
 
     A layout module finds its files, poses, times and intrinsics and hands them here; `extra` is its part
-    of describe(). Frame names (the layout's own file names) are in `frame_names`.
+    of describe(). frame_name(i) is frame i's own name: its depth file relative to the sequence folder.
     """
 
     deskewed = True  # a depth image is one exposure: nothing to deskew
@@ -349,10 +349,6 @@ class DepthFrameSource(PosedFrames):
         if len(world) < 3:
             raise CurationError(f"{self.root}: recording.up floor: no depth in frames {frames.tolist()}")
         return world
-    @property
-    def frame_names(self) -> list[str]:
-        return [str(p.relative_to(self.root)) if p.is_relative_to(self.root) else p.name for p in self.depth_files]
-
     def frame_name(self, index: int) -> str:
         path = self.depth_files[index]
         return str(path.relative_to(self.root)) if path.is_relative_to(self.root) else path.name
