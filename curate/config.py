@@ -18,17 +18,20 @@ from rap_model.features import KeypointConfig
 from .errors import CurateConfigError, CurationError
 
 Kind = Literal["scan", "submap"]
-SourceName = Literal["kitti", "folder", "rosbag", "mcap"]  # registered source types (curate.sources)
+# The registered source types (curate.sources): LiDAR recordings, then depth cameras and objects.
+SourceName = Literal["kitti", "folder", "rosbag", "mcap", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet"]
+UpRule = Literal["auto", "floor", "x", "y", "z", "-x", "-y", "-z"]  # curate.sources.depth
 PoseSource = Literal["auto", "tf", "topic", "file", "kiss-icp"]  # see curate.sources.bags.poses
 TimeUnit = Literal["auto", "s", "ms", "us", "ns"]
 DeskewMode = Literal["auto", "on", "off"]
 Proposal = Literal["local", "uniform"]
 KINDS: tuple[str, ...] = get_args(Kind)
 SOURCE_NAMES: tuple[str, ...] = get_args(SourceName)
+UP_RULES: tuple[str, ...] = get_args(UpRule)
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSource)
 TIME_UNITS: tuple[str, ...] = get_args(TimeUnit)
 # The keys of a preset's `recording:` mapping that are config defaults; the others document the dataset.
-PRESET_RECORDING_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic")
+PRESET_RECORDING_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic", "up", "max_depth", "depth_scale")
 
 
 @dataclass
@@ -84,6 +87,12 @@ class RecordingConfig:
     point_time_unit: TimeUnit = "auto"
     point_time_field: str | None = None  # None: the first of t, time, timestamp, time_stamp, offset_time
     odometry_max_range: float = 100.0  # poses "kiss-icp": kiss-icp's max_range (its voxel is max_range / 100)
+    # Depth cameras (curate.sources.depth): None takes the layout's own value.
+    intrinsics: list[float] | None = None  # fx fy cx cy [px]
+    depth_scale: float | None = None  # raw depth value / depth_scale = metres
+    max_depth: float | None = None  # metres; farther depth is dropped (None: none dropped)
+    up: UpRule = "auto"  # the world's up: auto (mean of the cameras' -y axes) | floor (auto refined by the floor) | x | y | z | -x | -y | -z
+    object_points: int = 10000  # modelnet: points sampled on each mesh's surface
 
 
 @dataclass
@@ -169,6 +178,8 @@ def preset_overrides(dataset: str, kind: str) -> dict:
     split = {k: entry[k] for k in ("validation", "validation_fraction") if k in entry}
     if split:
         out["split"] = split
+    if entry.get("keyframes"):  # e.g. the indoor thresholds of the depth-camera presets
+        out["keyframes"] = dict(entry["keyframes"])
     if entry.get("deskewed"):
         out["deskew"] = {"mode": "off"}
     recording = {k: v for k, v in (entry.get("recording") or {}).items() if k in PRESET_RECORDING_KEYS}
@@ -226,6 +237,7 @@ def validate(c: CurateConfig) -> None:
         (c.features.voxel_size > 0, "features.voxel_size must be positive"),
         (c.features.k_min <= c.features.k_max, "features.k_min must not exceed features.k_max"),
         (c.kind != "scan" or s.f_max == 1, f"search.f_max is {s.f_max} but scan samples have one keyframe per view (f_max = 1)"),
+        (c.recording.object_points >= 100, "recording.object_points must be at least 100"),
         (c.output.shard_max_samples >= 1, "output.shard_max_samples must be at least 1"),
     ]  # the choice-valued keys (deskew.mode, search.proposal, recording.*) are Literal fields: `build` checks them
     for ok, message in checks:
