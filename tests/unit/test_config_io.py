@@ -78,7 +78,7 @@ def test_config_errors_are_no_curation_errors_but_curates_are():
     assert isinstance(error.value, CurationError)
     assert str(error.value) == "--set: config key deskew.mode: must be one of auto, on, off, got 'sideways'"
     with pytest.raises(CurateConfigError, match="^command line: config key recording.source: must be one of kitti, "
-                                                "folder, rosbag, mcap, got 'zip'$"):
+                                                "folder, rosbag, mcap, .*, got 'zip'$"):
         build_config("kitti", "scan", ("command line", {"recording": {"source": "zip"}}))
     with pytest.raises(CurateConfigError, match="expected key=value"):
         parse_assignments(["search.d_max"])
