@@ -161,7 +161,9 @@ def test_bag_samples_equal_the_kitti_layout(kitti_curated, tmp_path, container):
     a, b = kitti_samples(kitti_curated), kitti_samples(tmp_path / "b")
     assert list(a) == list(b) and len(a) >= 2
     for key in a:
-        assert a[key].meta["views"] == b[key].meta["views"]
+        # The same frames; only the KITTI layout has a file per frame to name (views' frame_names).
+        assert [(v["frames"], v["reference_frame"]) for v in a[key].meta["views"]] == \
+               [(v["frames"], v["reference_frame"]) for v in b[key].meta["views"]]
         np.testing.assert_array_equal(a[key].keypoints, b[key].keypoints)
         np.testing.assert_array_equal(a[key].features, b[key].features)
         np.testing.assert_allclose(a[key].poses, b[key].poses, atol=1e-6)
