@@ -9,6 +9,7 @@
     curate synth --container rosbag1|ros2-sqlite3|ros2-mcap|mcap --out PATH [--layout NAME] [--stamp-at end|start]
                  [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth/bags.py)
     curate inspect OUT [--key KEY]
+    curate verify OUT (every shard's sha256, every sample's byte range and members, the manifest's checksum)
     curate merge OUT TASK_DIR... (one manifest over the folders of SLURM array tasks; see slurm/README.md)
 """
 
@@ -169,8 +170,12 @@ def run_curate(argv: list[str]) -> int:
                         point_time=point_time) for s in sequences]
     options = RunOptions(out=args.out, workers=max(1, args.workers), threads_per_worker=max(1, args.threads_per_worker),
                          on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress)
-    stats = CurationPipeline(configs, options).run(specs)
+    pipeline = CurationPipeline(configs, options)
+    stats = pipeline.run(specs)
     print(format_summary(report_stats(stats)))
+    if pipeline.repairs:
+        print(f"\nfound damaged and repaired ({len(pipeline.repairs)}):")
+        print("\n".join(f"  {line}" for line in pipeline.repairs))
     print(f"wrote {args.out}/manifest.parquet, shards in {args.out}/shards, report in {args.out}/report")
     return 0
 
@@ -239,6 +244,10 @@ def main(argv: list[str] | None = None) -> int:
             return run_synth(argv[1:])
         if argv and argv[0] == "inspect":
             return run_inspect(argv[1:])
+        if argv and argv[0] == "verify":
+            from .archive.verify import verify_main
+
+            return verify_main(argv[1:])
         if argv and argv[0] == "merge":
             from .archive.merge import merge_main
 

@@ -6,12 +6,23 @@ rap_model.atomic_io), so no other module builds a path into OUT or a temporary b
     OUT/state/        per (dataset, sequence, kind) prefix: the search result and the done marker; indexes
     OUT/cache/        per-keyframe products of running sequences (curate.stages.keyframe_store)
     OUT/report/       summary and PNGs (curate.report)
-    OUT/manifest.parquet, OUT/shards.parquet, OUT/run.json (curate.archive.manifest)
+    OUT/quarantine/   shards (and sidecars) that did not verify, moved aside, never deleted (their samples are rebuilt)
+    OUT/manifest.parquet, OUT/shards.parquet, OUT/run.json, OUT/manifest.sha256 (curate.archive.manifest)
+    OUT/.lock         "PID HOST" of the run writing the folder, locked with fcntl.flock for the run (lock())
+
+One writer per folder: a second run on a locked folder stops with "OUT is being written by pid N on
+HOST" (exit 2). The kernel drops the flock when its process dies however it dies, so the lock of a
+killed run is taken over by the next one, with a warning naming the dead run.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
+import os
+import socket
+import sys
 import zlib
 from pathlib import Path
 
@@ -36,7 +47,39 @@ class OutputFolder:
         self.state = self.root / "state"
         self.cache = self.root / "cache"
         self.report = self.root / "report"
+        self.quarantine = self.root / "quarantine"
         self.config_file = self.root / "curate.yaml"
+
+    def lock(self) -> None:
+        """Take OUT/.lock for this process (held until release() or exit); CurationError if another
+        run holds it."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        path = self.root / ".lock"
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            holder = os.pread(fd, 256, 0).decode(errors="replace").split()
+            os.close(fd)
+            if e.errno not in (errno.EWOULDBLOCK, errno.EACCES):
+                raise CurationError(f"{path}: cannot lock the output folder ({e.strerror})") from None
+            who = f"pid {holder[0]} on {holder[1]}" if len(holder) >= 2 else "another process"
+            raise CurationError(f"{self.root} is being written by {who}; wait for it to finish or use another --out") from None
+        previous = os.pread(fd, 256, 0).decode(errors="replace").split()
+        if len(previous) >= 2:
+            print(f"curate: warning: {path}: taking over the lock of pid {previous[0]} on {previous[1]}, which ended "
+                  f"without releasing it (killed?); its unfinished shards are discarded and redone", file=sys.stderr)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def release(self) -> None:
+        """Give OUT/.lock back (emptied: a lock file with a holder in it means a run that did not end)."""
+        fd = getattr(self, "_lock_fd", None)
+        if fd is not None:
+            os.ftruncate(fd, 0)
+            os.close(fd)
+            self._lock_fd = None
 
     def claim(self, configs: dict[str, CurateConfig]) -> None:
         """Record the run's configs; refuse a folder made with another config of the same kind."""
@@ -72,6 +115,10 @@ class OutputFolder:
 
     def is_done(self, prefix: str) -> bool:
         return self.state_file(prefix, "done").exists()
+
+    def clear_done(self, prefix: str) -> None:
+        """Mark (prefix) as unfinished, so that its missing samples are curated again."""
+        self.state_file(prefix, "done").unlink(missing_ok=True)
 
     def keyframe_store(self, dataset: str, sequence: str, config: CurateConfig) -> Path:
         """The per-keyframe products' folder; it depends only on what changes them, so kinds share it."""

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
+import sys
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -30,8 +32,9 @@ from tqdm import tqdm
 from rap_model.seeding import rng
 
 from . import __version__
-from .archive import ShardWriter, read_manifest, write_manifest
-from .archive.shards import resume_point, scan_completed
+from .archive import ArchiveError, ShardWriter, read_manifest, write_manifest
+from .archive.manifest import known_shards
+from .archive.shards import scan_completed
 from .config import KINDS, CurateConfig
 from .errors import CurationError
 from .output import OutputFolder, shard_prefix
@@ -123,26 +126,50 @@ class CurationPipeline:
         self.options = options
         self.out = OutputFolder(options.out)
         self.pool = TaskPool(options.workers, options.threads_per_worker, options.progress)
+        self.known: dict = {}  # shard name -> what the folder's previous manifest recorded (to verify a shard)
+        self.repairs: list[str] = []  # what was found damaged, moved aside and rebuilt: for the summary
+
+    def warn(self, message: str) -> None:
+        self.repairs.append(message)
+        print(f"curate: warning: {message}", file=sys.stderr, flush=True)
+
+    def scan(self, prefix: str, config: CurateConfig | None, allow_gaps: bool) -> list:
+        """The prefix's complete shards; what does not verify is moved into OUT/quarantine (and said)."""
+        moved: list = []
+        records = scan_completed(self.out.shards, prefix, fingerprint=None if config is None else config.fingerprint(),
+                                 known=self.known, quarantine=self.out.quarantine, moved=moved, allow_gaps=allow_gaps)
+        for path, target, reason in moved:
+            self.warn(f"{path}: {reason}; moved to {target}, its samples are curated again")
+        return records
 
     def run(self, specs: list[SourceSpec]) -> list[SequenceStats]:
         """Curate every sequence, then write the manifest and the report over the whole output folder."""
-        self.out.claim(self.configs)
-        stats: list[SequenceStats] = []
+        self.out.lock()  # one writer per output folder, for the whole run
         try:
-            for spec in tqdm(specs, desc="sequences", unit="seq", disable=not self.options.progress or len(specs) < 2):
-                stats.extend(self.curate_sequence(spec))
-            self.pool.close()
-        except BaseException:
-            self.pool.terminate()
-            raise
-        self.write_manifest_and_report(stats)
+            self.out.claim(self.configs)
+            try:
+                self.known = known_shards(self.out.root)
+            except ArchiveError as e:
+                self.warn(f"{e}; shards whose sidecars are lost cannot be checked against it")
+            stats: list[SequenceStats] = []
+            try:
+                for spec in tqdm(specs, desc="sequences", unit="seq", disable=not self.options.progress or len(specs) < 2):
+                    stats.extend(self.curate_sequence(spec))
+                self.pool.close()
+            except BaseException:
+                self.pool.terminate()
+                raise
+            self.write_manifest_and_report(stats)
+        finally:
+            self.out.release()
         return stats
 
     # -- one sequence ----------------------------------------------------------------------------
 
     def curate_sequence(self, spec: SourceSpec) -> list[SequenceStats]:
         """All configured kinds of one sequence; finished (sequence, kind) pairs are skipped."""
-        todo = [k for k in self.configs if not self.out.is_done(shard_prefix(spec.dataset, spec.sequence, k))]
+        todo = [k for k in self.configs if not self.out.is_done(shard_prefix(spec.dataset, spec.sequence, k))
+                or not self._done_is_intact(spec, k)]
         results = [self._load_done(spec, k) for k in self.configs if k not in todo]
         if not todo:
             return results
@@ -197,6 +224,20 @@ class CurationPipeline:
         usable = np.array([f for f in keyframes if store.has(int(f))], dtype=np.int64)
         return Keyframes(usable, store, dict(sorted(skipped.items())), timer, peak)
 
+    def _done_is_intact(self, spec: SourceSpec, kind: str) -> bool:
+        """Whether a finished (sequence, kind) still has all its samples in shards that verify; if not,
+        its done marker is cleared so that what is missing is curated again."""
+        prefix = shard_prefix(spec.dataset, spec.sequence, kind)
+        records = self.scan(prefix, self.configs[kind], allow_gaps=True)
+        expected = self.out.read_state(prefix, "done").get("accepted")
+        present = sum(r.samples for r in records)
+        if present == expected and [r.index for r in records] == list(range(len(records))):
+            return True
+        self.warn(f"{self.out.shards}/{prefix}-*.tar: {present} of {expected} samples in complete shards; "
+                  f"curating the missing ones again")
+        self.out.clear_done(prefix)
+        return False
+
     def _load_done(self, spec: SourceSpec, kind: str) -> SequenceStats:
         return SequenceStats(**self.out.read_state(shard_prefix(spec.dataset, spec.sequence, kind), "done"))
 
@@ -213,7 +254,8 @@ class CurationPipeline:
         stats.accepted, stats.rejected = len(result.samples), dict(result.rejections)
 
         self.out.shards.mkdir(parents=True, exist_ok=True)
-        done_keys, next_shard = resume_point(scan_completed(self.out.shards, prefix, fingerprint=config.fingerprint()))
+        records = self.scan(prefix, config, allow_gaps=True)
+        done_keys = {key for record in records for key in record.keys}
         meta_base = self.sample_meta(spec, source, config)
         tasks = []
         for index, sample in enumerate(result.samples):
@@ -222,15 +264,31 @@ class CurationPipeline:
                 intervals = [[int(f) for f in keyframes.indices[s:s + n]] for s, n in sample.intervals]
                 tasks.append(SampleTask(key, index, intervals, sample.overlap, config, str(keyframes.store.directory),
                                         meta_base, split_of(key, spec.sequence, config)))
-        with ShardWriter(self.out.shards, prefix, config.output.shard_max_samples, config.output.shard_max_bytes,
-                         start_index=next_shard, fingerprint=config.fingerprint()) as writer:
+        # Samples are written in search order and shards close at fixed bounds, so the samples missing
+        # before a complete shard (one moved aside) rebuild exactly the shards of that gap: one writer per gap.
+        first_of_shard = [(_sample_index(r.keys[0]), r.index) for r in records]
+        writer, writer_start = None, None
+        try:
             for built in self.pool.map(build_sample, tasks, f"{spec.sequence} {kind} samples"):
                 timer.add(built.seconds)
                 stats.peak_worker_rss_mb = max(stats.peak_worker_rss_mb, built.peak_rss_mb)
+                start = _gap_start(first_of_shard, _sample_index(built.key))
                 with timer("writing"):
+                    if writer is None or writer_start != start:
+                        if writer is not None:
+                            writer.close()
+                        writer = ShardWriter(self.out.shards, prefix, config.output.shard_max_samples,
+                                             config.output.shard_max_bytes, start_index=start,
+                                             fingerprint=config.fingerprint())
+                        writer_start = start
                     writer.write(built.key, built.members, built.row)
             with timer("writing"):
-                writer.close()
+                if writer is not None:
+                    writer.close()
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
         stats.seconds = timer.as_dict()
         return stats
 
@@ -304,8 +362,9 @@ class CurationPipeline:
         from .archive import SampleReader
         from .report import write_report
 
-        prefixes = sorted({p.name[: -len("-000000.tar.json")] for p in self.out.shards.glob("*.tar.json")})
-        records = [r for prefix in prefixes for r in scan_completed(self.out.shards, prefix)]
+        names = (_SHARD_FILE.match(p.name) for p in self.out.shards.glob("*.tar*"))
+        prefixes = sorted({m.group(1) for m in names if m is not None})
+        records = [r for prefix in prefixes for r in self.scan(prefix, None, allow_gaps=False)]
         any_config = next(iter(self.configs.values()))
         run_info = {
             "version": __version__,
@@ -316,6 +375,23 @@ class CurationPipeline:
         write_manifest(self.out.root, records, run_info)
         with SampleReader(self.out.root) as reader:
             write_report(self.out.report, read_manifest(self.out.root)[0], report_stats(stats), reader)
+
+
+_SHARD_FILE = re.compile(r"^(.+)-\d{6,}\.tar(\.json)?$")
+
+
+def _sample_index(key: str) -> int:
+    return int(key.rsplit("_", 1)[1])
+
+
+def _gap_start(first_of_shard: list[tuple[int, int]], sample: int) -> int:
+    """Index of the first shard to write `sample` into: after the last complete shard that starts before it."""
+    start = 0
+    for first_sample, shard in first_of_shard:
+        if first_sample > sample:
+            break
+        start = shard + 1
+    return start
 
 
 def _add(total: dict, part: dict) -> None:

@@ -9,7 +9,12 @@ interrupted run never shows a partial shard.
 Tar bytes depend only on the samples: mtime 0, uid/gid 0, empty owner names, mode 0644, members in
 sample_format.MEMBERS order, end-of-archive padding as Python's tarfile writes it. Samples of one
 prefix arrive in a fixed order and a shard closes at fixed bounds, so a resumed run (which discards
-the interrupted shard and restarts from its first sample) reproduces the shards of an uninterrupted one.
+the interrupted shard and restarts from its first sample) reproduces the shards of an uninterrupted one,
+and so does a run that rebuilds a shard moved aside in the middle (scan_completed(allow_gaps=True)).
+
+Nothing that verifies is deleted: scan_completed keeps a tar whose sidecar is lost when its bytes match
+the sha256 an earlier manifest recorded (`known`), rewriting the sidecar, and moves what does not
+verify into a quarantine folder.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import re
 import tarfile
 from dataclasses import dataclass
@@ -247,16 +253,7 @@ class ShardWriter:
             rows=tuple(self._rows),
             fingerprint=self.fingerprint,
         )
-        sidecar = {
-            "fingerprint": record.fingerprint,
-            "format": SIDECAR_FORMAT,
-            "name": record.name,
-            "samples": record.samples,
-            "bytes": record.bytes,
-            "sha256": record.sha256,
-            "rows": list(record.rows),
-        }
-        write_atomic(_sidecar_path(self._path), json.dumps(sidecar, sort_keys=True, allow_nan=False).encode())
+        _write_sidecar(record)
         self._records.append(record)
         self._next_index += 1
 
@@ -297,14 +294,84 @@ def _load_sidecar(tar_path: Path, index: int, verify_sha256: bool) -> ShardRecor
     return record
 
 
+@dataclass(frozen=True)
+class KnownShard:
+    """What an earlier manifest recorded about a shard: enough to verify its tar and rebuild its sidecar."""
+
+    bytes: int
+    sha256: str
+    rows: tuple[dict, ...]
+    fingerprint: str | None = None
+
+
+def _write_sidecar(record: ShardRecord) -> None:
+    sidecar = {
+        "fingerprint": record.fingerprint,
+        "format": SIDECAR_FORMAT,
+        "name": record.name,
+        "samples": record.samples,
+        "bytes": record.bytes,
+        "sha256": record.sha256,
+        "rows": list(record.rows),
+    }
+    write_atomic(_sidecar_path(record.path), json.dumps(sidecar, sort_keys=True, allow_nan=False).encode())
+
+
+def _from_known(tar_path: Path, index: int, known: KnownShard | None, fingerprint: str | None) -> ShardRecord | None:
+    """The record of a tar whose sidecar is unusable, when its bytes match what the manifest recorded
+    (size, then sha256); its sidecar is rewritten. None where it does not verify."""
+    if known is None or not known.rows:
+        return None
+    try:
+        if tar_path.stat().st_size != known.bytes or sha256_of(tar_path) != known.sha256:
+            return None
+    except OSError:
+        return None
+    record = ShardRecord(path=tar_path, index=index, samples=len(known.rows), bytes=known.bytes, sha256=known.sha256,
+                         rows=tuple(known.rows), fingerprint=known.fingerprint or fingerprint)
+    _write_sidecar(record)
+    return record
+
+
+def _set_aside(paths: list[Path], quarantine: Path | None, reason: str, moved: list | None) -> None:
+    """Move what does not verify into `quarantine` (never overwriting), or remove it without one."""
+    for path in paths:
+        if quarantine is None:
+            path.unlink()
+            continue
+        quarantine.mkdir(parents=True, exist_ok=True)
+        target = quarantine / path.name
+        n = 1
+        while target.exists():
+            target = quarantine / f"{path.name}.{n}"
+            n += 1
+        os.replace(path, target)
+        if moved is not None:
+            moved.append((path, target, reason))
+
+
 def scan_completed(
-    directory: str | Path, prefix: str, verify_sha256: bool = False, fingerprint: str | None = None
+    directory: str | Path,
+    prefix: str,
+    verify_sha256: bool = False,
+    fingerprint: str | None = None,
+    *,
+    known: dict[str, KnownShard] | None = None,
+    quarantine: str | Path | None = None,
+    moved: list | None = None,
+    allow_gaps: bool = False,
 ) -> list[ShardRecord]:
-    """Completed shards of `prefix` in index order, after removing what an interrupted run left:
-    temporaries, tars without a valid sidecar (size checked; sha256 too if asked) and orphan sidecars.
-    Raises ArchiveError if the completed shards do not run 0, 1, ... without a gap, or, with
-    `fingerprint`, if one was written by a run of another config."""
+    """Completed shards of `prefix` in index order, after clearing what an interrupted run left:
+    temporaries are removed; a tar whose sidecar is missing or invalid is kept (and its sidecar
+    rewritten) if its bytes match `known` (shard name -> KnownShard, from an earlier manifest), else
+    moved into `quarantine` with its sidecar, as is an orphan sidecar (removed where quarantine is None;
+    each move is appended to `moved` as (path, new path, reason)).
+    Raises ArchiveError if the completed shards do not run 0, 1, ... without a gap (unless allow_gaps:
+    a caller that rebuilds the missing ones), or, with `fingerprint`, if one was written by a run of
+    another config."""
     directory = Path(directory)
+    quarantine = None if quarantine is None else Path(quarantine)
+    known = known or {}
     if not directory.is_dir():
         return []
     pattern = re.compile(rf"^{re.escape(prefix)}-(\d{{{INDEX_DIGITS},}})\.tar(\.json)?$")
@@ -324,16 +391,19 @@ def scan_completed(
 
     records = []
     for index in sorted(set(tars) | set(sidecars)):
-        record = _load_sidecar(tars[index], index, verify_sha256) if index in tars else None
+        tar = tars.get(index)
+        record = _load_sidecar(tar, index, verify_sha256) if tar is not None else None
+        if record is None and tar is not None:
+            record = _from_known(tar, index, known.get(tar.name), fingerprint)
         if record is None:
-            for path in (tars.get(index), sidecars.get(index)):
-                if path is not None:
-                    path.unlink()
+            reason = ("no tar beside this sidecar" if tar is None else
+                      "no valid sidecar and no recorded sha256 that its bytes match")
+            _set_aside([p for p in (tar, sidecars.get(index)) if p is not None], quarantine, reason, moved)
         else:
             records.append(record)
 
     indices = [record.index for record in records]
-    if indices != list(range(len(records))):
+    if not allow_gaps and indices != list(range(len(records))):
         missing = sorted(set(range(max(indices) + 1)) - set(indices))
         raise ArchiveError(
             f"{directory}: shard {shard_name(prefix, missing[0])} is missing or was incomplete while later "
