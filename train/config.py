@@ -84,6 +84,7 @@ class LoopConfig:
     max_bad_steps: int = 10  # non-finite losses in a row that stop the run (with a diagnostic checkpoint)
     on_bad_sample: BadSamplePolicy = "skip"  # a corrupt sample: "skip" (warn, count) or "fail" (stop the run)
     preempt_exit_timeout_s: float = 120.0  # after a stop signal, exit hard if the clean exit takes longer
+    process_group_timeout_s: float = 300.0  # a collective waiting longer for a peer fails (torch's default: 30 min)
     requeue_on_sigterm: bool = False  # under SLURM, requeue after SIGTERM too (SIGUSR1 always requeues)
     progress: bool = True  # tqdm bar on rank 0
     tensorboard: bool = True
@@ -97,6 +98,8 @@ class LoopConfig:
               f"must be >= 1 or null, got {self.max_steps}")
         check(self.preempt_exit_timeout_s > 0, "preempt_exit_timeout_s",
               f"must be positive, got {self.preempt_exit_timeout_s}")
+        check(self.process_group_timeout_s > 0, "process_group_timeout_s",
+              f"must be positive, got {self.process_group_timeout_s}")
 
 
 @dataclass

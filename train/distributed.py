@@ -13,7 +13,16 @@ its local rank, or GPU 0 when the launcher gives every task one visible GPU.
 Stop signals (`StopSignals`): SIGUSR1 (SLURM's warning before the time limit, `sbatch --signal`) and
 SIGTERM (scancel, preemption) only set a flag; the loop agrees on it at the next step boundary. A
 timer armed by the first signal ends the process with EXIT_FORCED should the clean exit hang (a
-collective whose peer died). `requeue_slurm_job` puts the job back in the queue (`scontrol requeue`).
+collective whose peer died or froze). The timer is armed by a watcher thread, not by the Python signal
+handler: that handler runs only when the main thread is between bytecodes, never while it is blocked
+inside a collective. Python's C-level handler writes the signal's number to a wakeup pipe
+(`signal.set_wakeup_fd`) from whichever thread the kernel interrupts, and the watcher, blocked reading
+that pipe, sets the flag and arms the timer at once. `requeue_slurm_job` puts the job back in the queue
+(`scontrol requeue`).
+
+The process group's own timeout (`init_distributed(timeout=...)`, the config key
+`loop.process_group_timeout_s`, default 300 s) ends a collective that waits for a peer that never comes
+even without a signal.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ import torch.distributed as dist
 
 EXIT_PREEMPTED = 75  # stopped by a signal after writing a checkpoint (EX_TEMPFAIL: run again to continue)
 EXIT_FORCED = 76  # the forced-exit timer fired: the clean exit hung; resume from the last checkpoint
+PROCESS_GROUP_TIMEOUT_S = 300.0  # a collective that waits longer for a peer fails (torch's default is 30 min)
 
 Device = Literal["auto", "cpu", "cuda"]  # auto: CUDA when available
 STOP_SIGNALS = {signal.SIGTERM: 1, signal.SIGUSR1: 2}  # signal -> code; the highest one received counts
@@ -160,7 +170,7 @@ class Distributed:
 
 
 def init_distributed(device: Device = "auto", environ: Mapping[str, str] = os.environ,
-                     timeout: datetime.timedelta = datetime.timedelta(minutes=30)) -> Distributed:
+                     timeout: datetime.timedelta = datetime.timedelta(seconds=PROCESS_GROUP_TIMEOUT_S)) -> Distributed:
     """Join the process group of this launch (none for a single process) on `device` (auto|cpu|cuda)."""
     launch = detect_launch(environ)
     if device == "cuda" and not torch.cuda.is_available():
@@ -189,10 +199,11 @@ def init_distributed(device: Device = "auto", environ: Mapping[str, str] = os.en
 
 
 class StopSignals:
-    """SIGUSR1 / SIGTERM set `code` (see STOP_SIGNALS); the first one arms the forced-exit timer.
+    """SIGUSR1 / SIGTERM set `code` (see STOP_SIGNALS); the first one arms the forced-exit timer, from a
+    watcher thread, so that it is armed even while the main thread is blocked in a collective.
 
-    Use as a context manager around the loop: the previous handlers come back on exit and the timer
-    is cancelled.
+    Use as a context manager around the loop (in the main thread): the previous handlers and wakeup fd
+    come back on exit, the watcher stops and the timer is cancelled.
     """
 
     def __init__(self, exit_timeout_s: float):
@@ -200,10 +211,20 @@ class StopSignals:
         self.code = 0
         self._timer: threading.Timer | None = None
         self._previous: dict = {}
+        self._lock = threading.RLock()  # the handler may interrupt the main thread inside __exit__
+        self._pipe: tuple[int, int] | None = None
+        self._previous_wakeup = -1
+        self._watcher: threading.Thread | None = None
 
     def __enter__(self) -> "StopSignals":
         for signum in STOP_SIGNALS:
             self._previous[signum] = signal.signal(signum, self._handle)
+        read_end, write_end = os.pipe()
+        os.set_blocking(write_end, False)
+        self._pipe = (read_end, write_end)
+        self._previous_wakeup = signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+        self._watcher = threading.Thread(target=self._watch, name="rap-stop-signals", daemon=True)
+        self._watcher.start()
         return self
 
     def __exit__(self, *exc) -> None:
@@ -214,22 +235,50 @@ class StopSignals:
         for signum, handler in self._previous.items():
             signal.signal(signum, signal.SIG_IGN if ignore else handler)
         self._previous = {}
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
+        if self._pipe is not None:
+            signal.set_wakeup_fd(self._previous_wakeup)
+            read_end, write_end = self._pipe
+            os.write(write_end, b"\0")  # 0 is no signal: the watcher's cue to end
+            self._watcher.join(timeout=5)
+            os.close(read_end)
+            os.close(write_end)
+            self._pipe = self._watcher = None
+        with self._lock:
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
 
     @property
     def signal_name(self) -> str | None:
         return STOP_SIGNAL_NAMES[self.code]
 
+    def _watch(self) -> None:
+        read_end = self._pipe[0]
+        while True:
+            try:
+                data = os.read(read_end, 64)
+            except OSError:
+                return
+            for signum in data:
+                if signum == 0:
+                    return
+                if signum in STOP_SIGNALS:
+                    self._stop(signum)
+            if not data:
+                return
+
     def _handle(self, signum, frame) -> None:
-        # Runs between two bytecodes of the main thread: only set state, never block or collect.
-        self.code = max(self.code, STOP_SIGNALS[signum])
-        if self._timer is None:
-            self._timer = threading.Timer(self.exit_timeout_s, _force_exit, args=(signal.Signals(signum).name,
-                                                                                  self.exit_timeout_s))
-            self._timer.daemon = True
-            self._timer.start()
+        # Runs between two bytecodes of the main thread (the watcher has usually seen it already).
+        self._stop(signum)
+
+    def _stop(self, signum: int) -> None:
+        with self._lock:
+            self.code = max(self.code, STOP_SIGNALS[signum])
+            if self._timer is None:
+                self._timer = threading.Timer(self.exit_timeout_s, _force_exit,
+                                              args=(signal.Signals(signum).name, self.exit_timeout_s))
+                self._timer.daemon = True
+                self._timer.start()
 
 
 def _force_exit(signal_name: str, timeout_s: float) -> None:

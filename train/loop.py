@@ -28,6 +28,7 @@ last record of a step counts), tensorboard/, checkpoints/, loss_curves.png (at t
 
 from __future__ import annotations
 
+import datetime
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,7 +55,7 @@ class TrainResult:
 
 def train(config: TrainConfig, resume: str | None = None) -> TrainResult:
     """Run (or continue, `resume` = "auto" or a checkpoint path) the training of `config`."""
-    dist = init_distributed(config.device)
+    dist = init_distributed(config.device, timeout=datetime.timedelta(seconds=config.loop.process_group_timeout_s))
     try:
         with StopSignals(config.loop.preempt_exit_timeout_s) as stop:
             found, problem = None, None

@@ -2,7 +2,9 @@
 
 Formats:
 - `.bin`: KITTI Velodyne layout, float32 x y z intensity, 16 bytes per point (read with np.fromfile);
-- `.pcd` / `.ply`: read with open3d's tensor IO, which keeps every extra field;
+- `.pcd` / `.ply`: read with open3d's tensor IO, which keeps every extra field; the header is checked
+  first (open3d fills a missing x with zeros and reads a cut file silently): a missing x, y or z
+  field and point data shorter than the header promises are refused, named as such;
 - `.npy`: an (N, 3) or (N, 4) float array (x y z [intensity]) or a structured array with fields x, y, z.
 Per-point time is the first present field of curate.sources.point_time.TIME_FIELDS, returned raw (the
 stored dtype and values): its unit and origin are decided by point_time.absolute_point_times, the one
@@ -74,6 +76,117 @@ def _read_npy(path: Path) -> tuple[np.ndarray, np.ndarray | None, str | None]:
     return array[:, :3], None, None
 
 
+_PLY_TYPES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+              "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _header_lines(path: Path, end: str, limit: int = 1 << 16) -> tuple[list[str], int]:
+    """The text lines of a PLY/PCD header up to and including the line starting with `end`, and the
+    header's length in bytes."""
+    with open(path, "rb") as f:
+        head = f.read(limit)
+    lines, position = [], 0
+    while position < len(head):
+        newline = head.find(b"\n", position)
+        if newline < 0:
+            break
+        line = head[position:newline].decode("ascii", errors="replace").strip()
+        position = newline + 1
+        lines.append(line)
+        if line.split(maxsplit=1)[:1] == [end]:
+            return lines, position
+    raise ValueError(f"{path}: truncated or malformed {path.suffix[1:].upper()} header (no {end!r} line)")
+
+
+def _data_lines(path: Path, start: int) -> int:
+    with open(path, "rb") as f:
+        f.seek(start)
+        return sum(1 for line in f if line.strip())
+
+
+def _truncated(path: Path, points: int, need: int, have: int, unit: str) -> ValueError:
+    return ValueError(f"{path}: truncated: the header promises {points} points ({need} {unit}), the file holds {have} "
+                      f"{unit.split()[0]}")
+
+
+def _check_ply(path: Path) -> None:
+    """Refuse a PLY without x, y, z vertex properties, or whose vertex data is cut short."""
+    lines, header = _header_lines(path, "end_header")
+    if not lines or lines[0] != "ply":
+        raise ValueError(f"{path}: not a PLY file (no 'ply' magic line)")
+    fmt, element, vertices, properties, vertex_bytes, sized = None, None, 0, [], 0, True
+    for line in lines[1:]:
+        words = line.split()
+        if words[:1] == ["format"] and len(words) >= 2:
+            fmt = words[1]
+        elif words[:1] == ["element"] and len(words) >= 3:
+            element = words[1]
+            if element == "vertex":
+                try:
+                    vertices = int(words[2])
+                except ValueError:
+                    raise ValueError(f"{path}: PLY header: 'element vertex {words[2]}' is not a count") from None
+        elif words[:1] == ["property"] and element == "vertex" and len(words) >= 3:
+            properties.append(words[-1])
+            if words[1] == "list" or words[1] not in _PLY_TYPES:
+                sized = False
+            else:
+                vertex_bytes += _PLY_TYPES[words[1]]
+    missing = [axis for axis in "xyz" if axis not in properties]
+    if missing:
+        raise ValueError(f"{path}: PLY vertices have no {', '.join(repr(a) for a in missing)} property "
+                         f"(properties: {', '.join(properties) or 'none'})")
+    if fmt in ("binary_little_endian", "binary_big_endian") and sized:
+        need, have = vertices * vertex_bytes, path.stat().st_size - header
+        if have < need:
+            raise _truncated(path, vertices, need, have, "bytes of vertex data")
+    elif fmt == "ascii":
+        have = _data_lines(path, header)
+        if have < vertices:
+            raise _truncated(path, vertices, vertices, have, "lines")
+
+
+def _check_pcd(path: Path) -> None:
+    """Refuse a PCD without x, y, z fields, or whose point data is cut short."""
+    lines, header = _header_lines(path, "DATA")
+    fields: dict[str, list[str]] = {}
+    for line in lines:
+        words = line.split()
+        if words and not line.startswith("#"):
+            fields[words[0].upper()] = words[1:]
+    names = fields.get("FIELDS", [])
+    missing = [axis for axis in "xyz" if axis not in names]
+    if missing:
+        raise ValueError(f"{path}: PCD has no {', '.join(repr(a) for a in missing)} field "
+                         f"(fields: {', '.join(names) or 'none'})")
+    try:
+        if "POINTS" in fields:
+            points = int(fields["POINTS"][0])
+        else:
+            points = int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
+        sizes = [int(v) for v in fields.get("SIZE", [])]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+    except (KeyError, ValueError, IndexError, TypeError):
+        raise ValueError(f"{path}: PCD header: POINTS, SIZE or COUNT is not a number") from None
+    data = (fields.get("DATA") or ["?"])[0].lower()
+    size = path.stat().st_size - header
+    if data == "binary" and len(sizes) == len(names) == len(counts):
+        need = points * sum(s * c for s, c in zip(sizes, counts))
+        if size < need:
+            raise _truncated(path, points, need, size, "bytes of point data")
+    elif data == "binary_compressed":
+        with open(path, "rb") as f:
+            f.seek(header)
+            sizes_field = f.read(8)
+        compressed = int.from_bytes(sizes_field[:4], "little") if len(sizes_field) == 8 else None
+        if compressed is None or size < 8 + compressed:
+            raise _truncated(path, points, 8 + (compressed or 0), size, "bytes of compressed data")
+    elif data == "ascii":
+        have = _data_lines(path, header)
+        if have < points:
+            raise _truncated(path, points, points, have, "lines")
+
+
 def read_cloud(path: str | Path) -> Cloud:
     """Read one cloud; rejects empty clouds and non-finite coordinates or times."""
     path = Path(path)
@@ -87,6 +200,10 @@ def read_cloud(path: str | Path) -> Cloud:
     elif suffix == ".npy":
         points, point_time, field = _read_npy(path)
     else:
+        try:
+            (_check_ply if suffix == ".ply" else _check_pcd)(path)
+        except OSError as e:
+            raise ValueError(f"{path}: cannot read ({e.strerror})") from None
         points, point_time, field = _read_open3d(path)
     if len(points) == 0:
         raise ValueError(f"{path}: empty scan (no points)")
