@@ -26,6 +26,20 @@ from .errors import CurationError
 
 DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _workers(text: str) -> int:
+    return (os.cpu_count() or 1) if text == "auto" else _positive(text)
+
+
 def curate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="curate", description="Curate multi-view registration samples from recordings.",
@@ -46,8 +60,8 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="output folder (shards, manifest, report)")
     p.add_argument("--sequences", nargs="+", default=None, help="sequences to curate (default: all)")
     p.add_argument("--kind", choices=[*KINDS, "both"], default="scan")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
-    p.add_argument("--threads-per-worker", type=int, default=1)
+    p.add_argument("--workers", type=_workers, default="auto", help="worker processes, >= 1 or auto (default: all cores)")
+    p.add_argument("--threads-per-worker", type=_positive, default=1)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--config", type=Path, default=None, help="YAML file of config overrides")
     p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
@@ -168,7 +182,7 @@ def run_curate(argv: list[str]) -> int:
     point_time = any(c.deskew.mode != "off" for c in configs.values())
     specs = [SourceSpec(args.name or args.dataset, source_type, str(args.root), s, args.poses, args.times,
                         point_time=point_time) for s in sequences]
-    options = RunOptions(out=args.out, workers=max(1, args.workers), threads_per_worker=max(1, args.threads_per_worker),
+    options = RunOptions(out=args.out, workers=args.workers, threads_per_worker=args.threads_per_worker,
                          on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress)
     pipeline = CurationPipeline(configs, options)
     stats = pipeline.run(specs)

@@ -84,6 +84,8 @@ class RecordingConfig:
     point_time_unit: TimeUnit = "auto"
     point_time_field: str | None = None  # None: the first of t, time, timestamp, time_stamp, offset_time
     odometry_max_range: float = 100.0  # poses "kiss-icp": kiss-icp's max_range (its voxel is max_range / 100)
+    min_points: int = 10  # a scan with fewer points is a bad frame (refused, or skipped with --on-error skip)
+    max_coordinate: float = 1e5  # metres from the scan's origin; a scan with a point beyond it is a bad frame
 
 
 @dataclass
@@ -98,7 +100,12 @@ class DescriptorConfig:
         options = dict(self.options)
         if self.weights is not None:
             options["weights"] = self.weights
-        return build_descriptor(self.name, **options)
+        try:
+            return build_descriptor(self.name, **options)
+        except (ValueError, OSError, KeyError, RuntimeError) as e:  # a missing, unreadable or mismatching weights file
+            detail = (str(e).splitlines() or [type(e).__name__])[0]
+            raise CurationError(f"descriptor {self.name}" + (f" (--descriptor-weights {self.weights})" if self.weights
+                                                            else "") + f": {detail}") from None
 
 
 @dataclass
@@ -224,6 +231,8 @@ def validate(c: CurateConfig) -> None:
         (0.0 <= s.eps_overlap <= 1.0, "search.eps_overlap must be in [0, 1]"),
         (s.d_max > 0, "search.d_max must be positive"),
         (c.features.voxel_size > 0, "features.voxel_size must be positive"),
+        (c.recording.min_points >= 1, "recording.min_points must be at least 1"),
+        (c.recording.max_coordinate > 0, "recording.max_coordinate must be positive"),
         (c.features.k_min <= c.features.k_max, "features.k_min must not exceed features.k_max"),
         (c.kind != "scan" or s.f_max == 1, f"search.f_max is {s.f_max} but scan samples have one keyframe per view (f_max = 1)"),
         (c.output.shard_max_samples >= 1, "output.shard_max_samples must be at least 1"),

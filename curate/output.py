@@ -21,8 +21,10 @@ import errno
 import fcntl
 import json
 import os
+import re
 import socket
 import sys
+import unicodedata
 import zlib
 from pathlib import Path
 
@@ -36,8 +38,22 @@ from .config import CurateConfig
 from .errors import CurationError
 
 
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def safe_name(name: str) -> str:
+    """`name` where it is letters, digits, '_' and '-' only (what shard names and sample keys allow), else
+    an ASCII slug of it plus the crc32 of the name (distinct names stay distinct): "00 séq ü" ->
+    "00-seq-u-1a2b3c4d". Samples' meta and the manifest keep the name itself."""
+    if _SAFE_NAME.fullmatch(name):
+        return name
+    ascii_name = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode()
+    slug = re.sub(r"[^A-Za-z0-9_-]+", "-", ascii_name).strip("-") or "seq"
+    return f"{slug}-{zlib.crc32(name.encode()):08x}"
+
+
 def shard_prefix(dataset: str, sequence: str, kind: str) -> str:
-    return f"{dataset}-{sequence}-{kind}"
+    return f"{dataset}-{safe_name(sequence)}-{kind}"
 
 
 class OutputFolder:
@@ -124,4 +140,4 @@ class OutputFolder:
         """The per-keyframe products' folder; it depends only on what changes them, so kinds share it."""
         parts = json.dumps([config.deskew.__dict__, config.features.voxel_size,
                             config.search.overlap_voxel(config.features.voxel_size)], sort_keys=True)
-        return self.cache / f"{dataset}-{sequence}-{zlib.crc32(parts.encode()):08x}"
+        return self.cache / f"{dataset}-{safe_name(sequence)}-{zlib.crc32(parts.encode()):08x}"

@@ -37,7 +37,7 @@ from .archive.manifest import known_shards
 from .archive.shards import scan_completed
 from .config import KINDS, CurateConfig
 from .errors import CurationError
-from .output import OutputFolder, shard_prefix
+from .output import OutputFolder, safe_name, shard_prefix
 from .pool import TaskPool
 from .sources import PrepareContext, SourceSpec, source_type
 from .stages.features import descriptor_for
@@ -92,8 +92,8 @@ def report_stats(stats: list[SequenceStats]) -> dict:
 
 
 def sample_key(dataset: str, sequence: str, kind: str, index: int) -> str:
-    # WebDataset splits a key at its first dot: keys are dot-free.
-    return f"{dataset}_{sequence}_{kind}_{index:06d}".replace(".", "-")
+    # WebDataset splits a key at its first dot: keys are dot-free (and ASCII: output.safe_name).
+    return f"{dataset}_{safe_name(sequence)}_{kind}_{index:06d}"
 
 
 def split_of(key: str, sequence: str, config: CurateConfig) -> str:
@@ -144,6 +144,8 @@ class CurationPipeline:
 
     def run(self, specs: list[SourceSpec]) -> list[SequenceStats]:
         """Curate every sequence, then write the manifest and the report over the whole output folder."""
+        for config in self.configs.values():  # a bad descriptor (weights file) fails here, before any work
+            descriptor_for(config.descriptor)
         self.out.lock()  # one writer per output folder, for the whole run
         try:
             self.out.claim(self.configs)

@@ -74,6 +74,21 @@ class KeyframeResult:
     peak_rss_mb: float
 
 
+def check_scan(points: np.ndarray, config, sequence: str, frame: int) -> None:
+    """A scan too small to describe, or with coordinates no sensor measures (a unit or parsing error),
+    is a bad frame (FrameError: refused, or skipped and counted with --on-error skip)."""
+    limits = config.recording
+    if len(points) < limits.min_points:
+        raise FrameError(f"{sequence}/{frame}: {len(points)} points, fewer than recording.min_points="
+                         f"{limits.min_points}", sequence, frame)
+    reach = np.abs(points).max(axis=1)
+    far = reach > limits.max_coordinate
+    if far.any():
+        raise FrameError(f"{sequence}/{frame}: {int(far.sum())} of {len(points)} points lie beyond "
+                         f"recording.max_coordinate={limits.max_coordinate:g} m from the scan origin "
+                         f"(farthest {float(reach.max()):.3g} m; wrong unit or a corrupt file?)", sequence, frame)
+
+
 def prepare_keyframe(task: KeyframeTask) -> KeyframeResult:
     config, timer = task.config, StageTimer()
     source = _source(task.spec)
@@ -81,6 +96,7 @@ def prepare_keyframe(task: KeyframeTask) -> KeyframeResult:
     try:
         with timer("read"):
             frame = source.read(task.frame)
+        check_scan(frame.points, config, task.spec.sequence, task.frame)
         if wants_deskew(config.deskew, source.deskewed, frame):
             with timer("deskew"):
                 frame = deskew_frame(frame, *source.trajectory, config.deskew)

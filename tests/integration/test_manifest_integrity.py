@@ -55,8 +55,25 @@ def test_every_single_bit_flip_is_refused_by_every_reader(folder, capsys):
     assert len(read_manifest(folder)[0]) > 0
 
 
+def silent_flip(path: Path) -> int:
+    """A bit whose flip parquet reads without complaint and that changes the values read (the flips
+    that went unnoticed before the checksum)."""
+    original = path.read_bytes()
+    table = pq.read_table(path)
+    for bit in random.Random(3).sample(range(8 * len(original)), 8 * len(original)):
+        flip(path, bit)
+        try:
+            changed = not pq.read_table(path).equals(table)
+        except Exception:  # noqa: BLE001 - pyarrow raises many kinds on a damaged file
+            changed = False
+        if changed:
+            return bit
+        path.write_bytes(original)
+    raise AssertionError("no silent bit flip found")
+
+
 def test_training_refuses_a_flipped_manifest(folder, tmp_path, capsys):
-    flip(folder / "manifest.parquet", 8 * 200 + 3)
+    silent_flip(folder / "manifest.parquet")
     code = train_main(["--config", str(TINY), f"data.manifests=[{{path: {folder}}}]", f"out_dir={tmp_path / 'run'}",
                        "loop.max_steps=1", "loop.tensorboard=false", "loop.val_every=0"])
     assert code == 2
