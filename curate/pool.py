@@ -37,8 +37,10 @@ class TaskPool:
             return map(fn, tasks)
         if self._pool is None:
             # forkserver: workers start clean (no inherited open3d threads), cheaper than spawn.
-            self._pool = mp.get_context("forkserver").Pool(self.workers, initializer=init_worker,
-                                                            initargs=(self.threads_per_worker,))
+            # The forkserver and the workers die with this process (curate.parent_death).
+            context = mp.get_context("forkserver")
+            context.set_forkserver_preload(["__main__", "curate._forkserver_preload"])
+            self._pool = context.Pool(self.workers, initializer=init_worker, initargs=(self.threads_per_worker,))
         return self._pool.imap(fn, tasks, chunksize=1)
 
     def close(self) -> None:
