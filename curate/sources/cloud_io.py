@@ -148,7 +148,10 @@ def _check_ply(path: Path) -> None:
 
 def _check_pcd(path: Path) -> None:
     """Refuse a PCD without x, y, z fields, or whose point data is cut short."""
-    lines, header = _header_lines(path, "DATA")
+    try:
+        lines, header = _header_lines(path, "DATA")
+    except ValueError:
+        return  # no header at all: open3d reads nothing, and says so
     fields: dict[str, list[str]] = {}
     for line in lines:
         words = line.split()
