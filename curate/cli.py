@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import re
 import sys
@@ -269,6 +270,15 @@ def main(argv: list[str] | None = None) -> int:
         return run_curate(argv)
     except CurationError as e:
         print(f"curate: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk is bad input too: one line, exit 2 (what was written stays intact)
+        from rap_model.atomic_io import disk_full_error
+
+        full = e if e.errno == errno.ENOSPC and "no space left on" in str(e) else (
+            disk_full_error(e, Path(e.filename)) if e.filename else None)
+        if full is None:
+            raise
+        print(f"curate: error: {full}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("curate: interrupted; re-run the same command to continue", file=sys.stderr)

@@ -49,6 +49,7 @@ import sys
 from pathlib import Path
 
 from curate.archive import ArchiveError
+from rap_model.atomic_io import DiskFullError
 from rap_model.checkpoint import CheckpointError
 from rap_model.config_io import ConfigError
 
@@ -61,8 +62,9 @@ EXIT_INTERRUPTED = 130
 _STATUS_EXIT = {"finished": 0, "preempted": EXIT_PREEMPTED, "diverged": EXIT_DIVERGED}
 # Bad input, each a one-line message naming the key, file or variable: ConfigError (train's
 # TrainConfigError and the sections' own checks), TrainDataError, CheckpointError, ArchiveError (the
-# curated data), LaunchError. Anything else is a bug and keeps its traceback (exit 1).
-_BAD_INPUT = (ConfigError, TrainDataError, CheckpointError, ArchiveError, LaunchError)
+# curated data), LaunchError, DiskFullError (a full disk under a checkpoint or log). Anything else is a bug and
+# keeps its traceback (exit 1).
+_BAD_INPUT = (ConfigError, TrainDataError, CheckpointError, ArchiveError, LaunchError, DiskFullError)
 
 
 def train_parser() -> argparse.ArgumentParser:

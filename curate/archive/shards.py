@@ -194,7 +194,7 @@ class ShardWriter:
         if self._file is None:
             self._open_shard()
         span_offset = self._size
-        self._file.file.write(blob)
+        self._file.write(blob)
         self._hash.update(blob)
         self._size += len(blob)
         self._keys.add(key)
@@ -239,7 +239,7 @@ class ShardWriter:
 
     def _finish_shard(self) -> None:
         ending = b"\0" * (_archive_size(self._size) - self._size)
-        self._file.file.write(ending)
+        self._file.write(ending)
         self._hash.update(ending)
         self._file.commit()
         self._file = None
