@@ -318,6 +318,7 @@ def test_manifests_with_other_descriptor_weights_or_radius_are_refused(curated, 
     frame["descriptor_id"] = "0123456789abcdef"
     pq.write_table(pa.Table.from_pandas(frame, preserve_index=False).replace_schema_metadata(table.schema.metadata),
                    manifest)
+    (other / "manifest.sha256").unlink()  # edited by hand: no checksum to match any more
     assert SampleIndex.from_manifests([other]).descriptor_name == "fpfh"
     with pytest.raises(ValueError, match="disagree on the descriptor"):
         SampleIndex.from_manifests([curated, other])

@@ -32,6 +32,8 @@ import datetime
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from rap_model.checkpoint import CheckpointError
 
 from .checkpoint import Counters, Position, checkpoint_dir, list_checkpoints, load_state, resolve_resume
@@ -56,6 +58,12 @@ class TrainResult:
 def train(config: TrainConfig, resume: str | None = None) -> TrainResult:
     """Run (or continue, `resume` = "auto" or a checkpoint path) the training of `config`."""
     dist = init_distributed(config.device, timeout=datetime.timedelta(seconds=config.loop.process_group_timeout_s))
+    deterministic = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    if dist.device.type == "cpu":
+        # Some CPU kernels (the accumulating backward of indexing and embeddings) add concurrently with
+        # more than one thread, so their float sums vary in the last bits between runs; their
+        # deterministic variants make two CPU runs with the same thread count bit-identical.
+        torch.use_deterministic_algorithms(True, warn_only=True)
     try:
         with StopSignals(config.loop.preempt_exit_timeout_s) as stop:
             found, problem = None, None
@@ -74,6 +82,7 @@ def train(config: TrainConfig, resume: str | None = None) -> TrainResult:
             return TrainResult(status, trainer.position, trainer.counters, trainer.last_loss, trainer.last_checkpoint,
                                trainer.out_dir, trainer.local_steps, trainer.local_tokens)
     finally:
+        torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
         dist.close()
 
 

@@ -13,7 +13,9 @@ One optimizer step (`train_step`) on each of W ranks with M = loop.micro_batches
  3. Forward and backward of each micro-batch (DDP syncs gradients on the last one only). The noise
     and times of a micro-batch are drawn from a generator seeded by (seed, epoch, step, virtual
     rank); augmentation by (seed, epoch, sample, draw) in the dataset. Nothing depends on the global
-    RNG after the model's initialization, so a resumed run continues bit for bit (on CPU).
+    RNG after the model's initialization, and on CPU train.loop turns on torch's deterministic algorithms, so
+    two CPU runs (uninterrupted or resumed) with the same number of threads are bit-identical; other
+    thread counts, and CUDA, agree to rounding only.
  4. Gradient clipping (optim.grad_clip, 0.5), then the optimizers, the lr schedule and the EMA. A
     non-finite loss or gradient norm (identical on all ranks, as both are computed from reduced
     values) skips the update and is counted; loop.max_bad_steps of them in a row stop the run
