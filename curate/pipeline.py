@@ -12,7 +12,11 @@
 
 Samples are written in their search order, so a run is reproducible from its seed whatever the number
 of workers, and a re-run after an interruption continues after the last complete shard with the samples
-an uninterrupted run makes. Every path under OUT and every write belongs to output.OutputFolder.
+an uninterrupted run makes. A re-run also checks the finished pairs: a shard whose sidecar is lost is
+kept when its bytes match the sha256 of the folder's last manifest, one that does not verify is moved
+into OUT/quarantine and its samples are built again into the same shard (one writer per gap), so the
+run ends with the uninterrupted run's manifest. One run at a time holds OUT (output.OutputFolder.lock).
+Every path under OUT and every write belongs to output.OutputFolder.
 """
 
 from __future__ import annotations
