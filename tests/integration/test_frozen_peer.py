@@ -11,7 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 
 from train.checkpoint import latest_valid_state, list_checkpoints
 from train.config import load_config
