@@ -9,6 +9,7 @@
     curate synth --container rosbag1|ros2-sqlite3|ros2-mcap|mcap --out PATH [--layout NAME] [--stamp-at end|start]
                  [--organized] [--split-every N] (one sequence as a robot recording; see curate/synth/bags.py)
     curate inspect OUT [--key KEY]
+    curate verify OUT (every shard's sha256, every sample's byte range and members, the manifest's checksum)
     curate merge OUT TASK_DIR... (one manifest over the folders of SLURM array tasks; see slurm/README.md)
     curate export OUT --format rap-folder|rap-hdf5 --to DIR [--frame world|view]  (RAP's data layout)
     curate --source rap --root DIR --out OUT   (a RAP data root read back as a curated dataset)
@@ -17,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import re
 import sys
@@ -26,6 +28,20 @@ from .config import KINDS, build_config, for_kind, load_yaml_overrides, parse_as
 from .errors import CurationError
 
 DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _workers(text: str) -> int:
+    return (os.cpu_count() or 1) if text == "auto" else _positive(text)
+
 
 def curate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -48,8 +64,8 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="output folder (shards, manifest, report)")
     p.add_argument("--sequences", nargs="+", default=None, help="sequences to curate (default: all)")
     p.add_argument("--kind", choices=[*KINDS, "both"], default="scan")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
-    p.add_argument("--threads-per-worker", type=int, default=1)
+    p.add_argument("--workers", type=_workers, default="auto", help="worker processes, >= 1 or auto (default: all cores)")
+    p.add_argument("--threads-per-worker", type=_positive, default=1)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--config", type=Path, default=None, help="YAML file of config overrides")
     p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
@@ -173,10 +189,14 @@ def run_curate(argv: list[str]) -> int:
     point_time = any(c.deskew.mode != "off" for c in configs.values())
     specs = [SourceSpec(args.name or args.dataset, source_type, str(args.root), s, args.poses, args.times,
                         point_time=point_time) for s in sequences]
-    options = RunOptions(out=args.out, workers=max(1, args.workers), threads_per_worker=max(1, args.threads_per_worker),
+    options = RunOptions(out=args.out, workers=args.workers, threads_per_worker=args.threads_per_worker,
                          on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress)
-    stats = CurationPipeline(configs, options).run(specs)
+    pipeline = CurationPipeline(configs, options)
+    stats = pipeline.run(specs)
     print(format_summary(report_stats(stats)))
+    if pipeline.repairs:
+        print(f"\nfound damaged and repaired ({len(pipeline.repairs)}):")
+        print("\n".join(f"  {line}" for line in pipeline.repairs))
     print(f"wrote {args.out}/manifest.parquet, shards in {args.out}/shards, report in {args.out}/report")
     return 0
 
@@ -250,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
             return run_synth(argv[1:])
         if argv and argv[0] == "inspect":
             return run_inspect(argv[1:])
+        if argv and argv[0] == "verify":
+            from .archive.verify import verify_main
+
+            return verify_main(argv[1:])
         if argv and argv[0] == "export":  # curated samples -> RAP's training-data layout (curate/rap_format.py)
             from .rap_format import export_main
             return export_main(argv[1:])
@@ -263,6 +287,15 @@ def main(argv: list[str] | None = None) -> int:
         return run_curate(argv)
     except CurationError as e:
         print(f"curate: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk is bad input too: one line, exit 2 (what was written stays intact)
+        from rap_model.atomic_io import disk_full_error
+
+        full = e if e.errno == errno.ENOSPC and "no space left on" in str(e) else (
+            disk_full_error(e, Path(e.filename)) if e.filename else None)
+        if full is None:
+            raise
+        print(f"curate: error: {full}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("curate: interrupted; re-run the same command to continue", file=sys.stderr)

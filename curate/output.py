@@ -6,12 +6,25 @@ rap_model.atomic_io), so no other module builds a path into OUT or a temporary b
     OUT/state/        per (dataset, sequence, kind) prefix: the search result and the done marker; indexes
     OUT/cache/        per-keyframe products of running sequences (curate.stages.keyframe_store)
     OUT/report/       summary and PNGs (curate.report)
-    OUT/manifest.parquet, OUT/shards.parquet, OUT/run.json (curate.archive.manifest)
+    OUT/quarantine/   shards (and sidecars) that did not verify, moved aside, never deleted (their samples are rebuilt)
+    OUT/manifest.parquet, OUT/shards.parquet, OUT/run.json, OUT/manifest.sha256 (curate.archive.manifest)
+    OUT/.lock         "PID HOST" of the run writing the folder, locked with fcntl.flock for the run (lock())
+
+One writer per folder: a second run on a locked folder stops with "OUT is being written by pid N on
+HOST" (exit 2). The kernel drops the flock when its process dies however it dies, so the lock of a
+killed run is taken over by the next one, with a warning naming the dead run.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
+import os
+import re
+import socket
+import sys
+import unicodedata
 import zlib
 from pathlib import Path
 
@@ -25,8 +38,22 @@ from .config import CurateConfig
 from .errors import CurationError
 
 
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def safe_name(name: str) -> str:
+    """`name` where it is letters, digits, '_' and '-' only (what shard names and sample keys allow), else
+    an ASCII slug of it plus the crc32 of the name (distinct names stay distinct): "00 séq ü" ->
+    "00-seq-u-1a2b3c4d". Samples' meta and the manifest keep the name itself."""
+    if _SAFE_NAME.fullmatch(name):
+        return name
+    ascii_name = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode()
+    slug = re.sub(r"[^A-Za-z0-9_-]+", "-", ascii_name).strip("-") or "seq"
+    return f"{slug}-{zlib.crc32(name.encode()):08x}"
+
+
 def shard_prefix(dataset: str, sequence: str, kind: str) -> str:
-    return f"{dataset}-{sequence}-{kind}"
+    return f"{dataset}-{safe_name(sequence)}-{kind}"
 
 
 class OutputFolder:
@@ -36,7 +63,39 @@ class OutputFolder:
         self.state = self.root / "state"
         self.cache = self.root / "cache"
         self.report = self.root / "report"
+        self.quarantine = self.root / "quarantine"
         self.config_file = self.root / "curate.yaml"
+
+    def lock(self) -> None:
+        """Take OUT/.lock for this process (held until release() or exit); CurationError if another
+        run holds it."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        path = self.root / ".lock"
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            holder = os.pread(fd, 256, 0).decode(errors="replace").split()
+            os.close(fd)
+            if e.errno not in (errno.EWOULDBLOCK, errno.EACCES):
+                raise CurationError(f"{path}: cannot lock the output folder ({e.strerror})") from None
+            who = f"pid {holder[0]} on {holder[1]}" if len(holder) >= 2 else "another process"
+            raise CurationError(f"{self.root} is being written by {who}; wait for it to finish or use another --out") from None
+        previous = os.pread(fd, 256, 0).decode(errors="replace").split()
+        if len(previous) >= 2:
+            print(f"curate: warning: {path}: taking over the lock of pid {previous[0]} on {previous[1]}, which ended "
+                  f"without releasing it (killed?); its unfinished shards are discarded and redone", file=sys.stderr)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def release(self) -> None:
+        """Give OUT/.lock back (emptied: a lock file with a holder in it means a run that did not end)."""
+        fd = getattr(self, "_lock_fd", None)
+        if fd is not None:
+            os.ftruncate(fd, 0)
+            os.close(fd)
+            self._lock_fd = None
 
     def claim(self, configs: dict[str, CurateConfig]) -> None:
         """Record the run's configs; refuse a folder made with another config of the same kind."""
@@ -73,8 +132,12 @@ class OutputFolder:
     def is_done(self, prefix: str) -> bool:
         return self.state_file(prefix, "done").exists()
 
+    def clear_done(self, prefix: str) -> None:
+        """Mark (prefix) as unfinished, so that its missing samples are curated again."""
+        self.state_file(prefix, "done").unlink(missing_ok=True)
+
     def keyframe_store(self, dataset: str, sequence: str, config: CurateConfig) -> Path:
         """The per-keyframe products' folder; it depends only on what changes them, so kinds share it."""
         parts = json.dumps([config.deskew.__dict__, config.features.voxel_size,
                             config.search.overlap_voxel(config.features.voxel_size)], sort_keys=True)
-        return self.cache / f"{dataset}-{sequence}-{zlib.crc32(parts.encode()):08x}"
+        return self.cache / f"{dataset}-{safe_name(sequence)}-{zlib.crc32(parts.encode()):08x}"
