@@ -170,7 +170,8 @@ def _configs(args) -> dict:
 
 
 def run_curate(argv: list[str]) -> int:
-    from .pipeline import CurationPipeline, RunOptions, report_stats
+    from .pipeline import CurationPipeline, RunOptions
+    from .stats import report_stats
     from .report import format_summary
     from .sources import SourceSpec, list_sequences, source_type_of
 

@@ -16,7 +16,8 @@ an uninterrupted run makes. A re-run also checks the finished pairs: a shard who
 kept when its bytes match the sha256 of the folder's last manifest, one that does not verify is moved
 into OUT/quarantine and its samples are built again into the same shard (one writer per gap), so the
 run ends with the uninterrupted run's manifest. One run at a time holds OUT (output.OutputFolder.lock).
-Every path under OUT and every write belongs to output.OutputFolder.
+Every path under OUT and every write belongs to output.OutputFolder. (A little over 350 lines: the
+repair of damaged shards needs the search order, so it lives here with the run.)
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import re
 import sys
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,7 @@ from .stages.keyframes import select_keyframes
 from .stages.overlap import union_keys
 from .stages.search import SampleSpec, SearchResult, ViewGeometry, search_samples
 from .tasks import KeyframeTask, SampleTask, build_sample, prepare_keyframe
+from .stats import SequenceStats, add_seconds, report_stats
 from .timing import StageTimer
 
 
@@ -61,38 +63,6 @@ class RunOptions:
     on_error: str = "fail"  # fail | skip
     keep_cache: bool = False
     progress: bool = True
-
-
-@dataclass
-class SequenceStats:
-    dataset: str
-    sequence: str
-    kind: str
-    frames: int = 0
-    keyframes: int = 0
-    skipped_frames: dict = field(default_factory=dict)  # frame index -> reason
-    targets: int = 0
-    attempts: int = 0
-    accepted: int = 0
-    rejected: dict = field(default_factory=dict)  # reason -> attempts
-    seconds: dict = field(default_factory=dict)  # stage -> seconds (summed over workers)
-    wall_seconds: float = 0.0
-    peak_worker_rss_mb: float = 0.0  # largest resident set of any process that did per-frame work
-    dropped_scans: dict = field(default_factory=dict)  # reason -> scans left out (outside the trajectory, ...)
-
-    @property
-    def name(self) -> str:
-        return f"{self.dataset}/{self.sequence}/{self.kind}"
-
-    def report_entry(self) -> dict:
-        entry = {k: v for k, v in self.__dict__.items() if k not in ("dataset", "sequence", "kind")}
-        entry["skipped_frames"] = [{"frame": int(f), "reason": r} for f, r in self.skipped_frames.items()]
-        return entry
-
-
-def report_stats(stats: list[SequenceStats]) -> dict:
-    """The run's bookkeeping in the shape `curate.report` reads."""
-    return {"sequences": {s.name: s.report_entry() for s in stats}}
 
 
 def sample_key(dataset: str, sequence: str, kind: str, index: int) -> str:
@@ -196,7 +166,7 @@ class CurationPipeline:
                 stats.frames, stats.keyframes = len(source), len(keyframes)
                 stats.skipped_frames = products.skipped
                 stats.peak_worker_rss_mb = max(stats.peak_worker_rss_mb, products.peak_rss_mb)
-                _add(stats.seconds, timer.as_dict() | (products.timer.as_dict() if position == 0 else {}))
+                add_seconds(stats.seconds, timer.as_dict() | (products.timer.as_dict() if position == 0 else {}))
                 stats.dropped_scans = source.describe().get("dropped", {})
                 stats.wall_seconds = time.perf_counter() - start
                 self.out.write_state(shard_prefix(spec.dataset, spec.sequence, kind), "done", stats.__dict__)
@@ -402,8 +372,3 @@ def _gap_start(first_of_shard: list[tuple[int, int]], sample: int) -> int:
             break
         start = shard + 1
     return start
-
-
-def _add(total: dict, part: dict) -> None:
-    for k, v in part.items():
-        total[k] = total.get(k, 0.0) + v

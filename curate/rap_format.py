@@ -1,5 +1,7 @@
 """RAP's on-disk training data, both ways: export curated samples for RAP's training code, and read a
 RAP data root back as a curated dataset.
+(Over 350 lines: both directions (export, import) and both layouts (folder, HDF5) share the one set
+of layout rules taken from RAP's dataset.py; split, they would drift apart.)
 
 The layout is the one PRBonn/RAP's `rectified_point_flow/data/dataset.py` (PointCloudDataset) and
 `datamodule.py` (PointCloudDataModule) read, and `dataset_process/utils/io_utils.py` writes:

@@ -1,4 +1,6 @@
 """The parquet manifest of a curated archive: a row per sample, a row per shard, the run's identity.
+(Over 350 lines on purpose: the schema, its writing, its checked reading (checksum, column ranges) and
+the merge are one file format, kept in one place.)
 
 Files in the manifest directory (written under temporary names, then renamed; manifest.parquet last):
   manifest.parquet  one row per sample, SAMPLE_SCHEMA columns first, then any extra caller columns;

@@ -1,4 +1,6 @@
 """Atomic, deterministic WebDataset tar shards, and the resume scan that finds the completed ones.
+(Over 350 lines on purpose: writing a shard, finding the complete ones and deciding what a damaged one is
+are one protocol; split, each half would restate the other's rules.)
 
 A shard `PREFIX-000012.tar` is written as a temporary (rap_model.atomic_io: `PREFIX-000012.tar.tmp.PID`) and renamed when complete; then its
 sidecar `PREFIX-000012.tar.json` (sample count, byte size, sha256 and one manifest row per sample:

@@ -1,4 +1,6 @@
 """Depth cameras: depth images to clouds, gravity, and the FrameSource every RGB-D layout shares.
+(Over 350 lines: the depth readers, back-projection, the gravity rules and the shared source that the
+four RGB-D layouts subclass; gravity could become its own module when a second user appears.)
 
 - Back-projection (pinhole, no distortion): pixel (u, v) with raw value d > 0 becomes
   z = d / depth_scale [m], x = (u - cx) z / fx, y = (v - cy) z / fy, in the camera frame (x right,
