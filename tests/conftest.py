@@ -54,3 +54,25 @@ def curated_synthetic(tmp_path_factory) -> Path:
                         "--workers", "1", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
                         "--no-progress"]) == 0
     return root / "curated"
+
+
+def _torchrun_workers(launcher: int) -> dict[int, int]:
+    workers, pending = {}, [launcher]
+    while pending:
+        pid = pending.pop()
+        try:
+            children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+            environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        except FileNotFoundError:
+            continue
+        ranks = [e.split(b"=", 1)[1] for e in environ if e.startswith(b"RANK=")]
+        if ranks and pid != launcher:
+            workers[int(ranks[0])] = pid
+        pending += [int(c) for c in children]
+    return workers
+
+
+@pytest.fixture
+def worker_pids():
+    """A function: rank -> pid of the torchrun workers under a launcher pid (read from /proc)."""
+    return _torchrun_workers

@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from rap_model.atomic_io import atomic_write, write_atomic
+from rap_model.atomic_io import write_atomic
 
 from .errors import ArchiveError
 from .sample_format import MEMBERS, REQUIRED_MEMBERS, member_stem

@@ -21,23 +21,6 @@ TINY = REPO / "configs" / "tiny.yaml"
 EXIT_TIMEOUT_S = 5
 
 
-def worker_pids(launcher: int) -> dict[int, int]:
-    """rank -> pid of the torchrun workers under `launcher` (read from /proc)."""
-    workers, pending = {}, [launcher]
-    while pending:
-        pid = pending.pop()
-        try:
-            children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-            environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
-        except FileNotFoundError:
-            continue
-        ranks = [e.split(b"=", 1)[1] for e in environ if e.startswith(b"RANK=")]
-        if ranks and pid != launcher:
-            workers[int(ranks[0])] = pid
-        pending += [int(c) for c in children]
-    return workers
-
-
 def steps_logged(out: Path) -> int:
     try:
         return max((r["step"] for r in read_metrics(out / "metrics.jsonl") if r["kind"] == "train"), default=0)
@@ -45,7 +28,7 @@ def steps_logged(out: Path) -> int:
         return 0
 
 
-def test_sigterm_ends_a_rank_blocked_on_a_frozen_peer(curated_synthetic, tmp_path):
+def test_sigterm_ends_a_rank_blocked_on_a_frozen_peer(curated_synthetic, tmp_path, worker_pids):
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "RANK", "WORLD_SIZE", "LOCAL_RANK",
                                                                     "MASTER_"))}

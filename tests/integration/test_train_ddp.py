@@ -93,24 +93,7 @@ def test_two_ranks_train_together_like_one_process_with_two_micro_batches(curate
     assert_close_weights(single, ddp_run)
 
 
-def worker_pids(launcher: int) -> dict[int, int]:
-    """rank -> pid of the torchrun workers under `launcher` (read from /proc)."""
-    workers, pending = {}, [launcher]
-    while pending:
-        pid = pending.pop()
-        try:
-            children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-            environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
-        except FileNotFoundError:
-            continue
-        ranks = [e.split(b"=", 1)[1] for e in environ if e.startswith(b"RANK=")]
-        if ranks and pid != launcher:
-            workers[int(ranks[0])] = pid
-        pending += [int(c) for c in children]
-    return workers
-
-
-def test_a_signal_to_one_rank_stops_all_ranks_at_one_step(curated_synthetic, ddp_run, tmp_path):
+def test_a_signal_to_one_rank_stops_all_ranks_at_one_step(curated_synthetic, ddp_run, tmp_path, worker_pids):
     out = tmp_path / "run"
     process = torchrun(curated_synthetic, out)
     deadline = time.monotonic() + 180
