@@ -425,6 +425,13 @@ def configured_intrinsics(spec, default: Intrinsics | None, where: str, hint: st
     return default
 
 
+def camera_options(spec, depth_scale: float) -> dict:
+    """The recording.* options every depth layout takes (DepthFrameSource's keywords): the depth scale
+    (the layout's own default), max_depth and the up rule."""
+    return {"depth_scale": recording_value(spec, "depth_scale", depth_scale),
+            "max_depth": recording_value(spec, "max_depth"), "up": recording_value(spec, "up", "auto")}
+
+
 def recording_value(spec, key: str, default=None):
     """recording.<key> of a spec (None where the spec carries no recording config)."""
     recording = getattr(spec, "recording", None)

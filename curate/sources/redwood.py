@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CurationError
-from .depth import (DEPTH_OPTIONS, DepthFrameSource, Intrinsics, check_poses, configured_intrinsics, prepare_recording,
-                    recording_value, sequence_folder, sequence_folders)
+from .depth import (DEPTH_OPTIONS, DepthFrameSource, Intrinsics, camera_options, check_poses,
+                    configured_intrinsics, prepare_recording, recording_value, sequence_folder,
+                    sequence_folders)
 from .registry import SourceType, register
 
 DEPTH_SCALE = 1000.0
@@ -100,8 +101,7 @@ def open_redwood(spec) -> DepthFrameSource:
     return DepthFrameSource(
         dataset=spec.dataset, sequence=spec.sequence, layout="redwood", root=folder, depth_files=files,
         camera_poses=poses, times=None, intrinsics=intrinsics,
-        depth_scale=recording_value(spec, "depth_scale", DEPTH_SCALE), max_depth=recording_value(spec, "max_depth"),
-        up=recording_value(spec, "up", "auto"),
+        **camera_options(spec, DEPTH_SCALE),
         extra={"poses_file": str(log.resolve()), "poses_format": "redwood-log",
                "intrinsics_file": str(cameras[0].resolve()) if default is not None else "recording.intrinsics",
                "pose_convention": "camera-to-world"})

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CurationError
-from .depth import (DEPTH_OPTIONS, DepthFrameSource, Intrinsics, check_poses, configured_intrinsics, prepare_recording,
-                    recording_value, sequence_folder, sequence_folders)
+from .depth import (DEPTH_OPTIONS, DepthFrameSource, camera_options, check_poses, prepare_recording,
+                    sequence_folder, sequence_folders)
 from .registry import SourceType, register
-from .threedmatch_rgbd import read_matrix
+from .threedmatch_rgbd import matrix_intrinsics, read_matrix
 
 DEPTH_SCALE = 1000.0
 WHAT = "a ScanNet export (depth/ and pose/ folders)"
@@ -49,18 +49,14 @@ def open_scannet(spec) -> DepthFrameSource:
     poses = poses[finite]
     check_poses(poses, [str(p) for p in pose_files])
     k_file = folder / "intrinsic" / "intrinsic_depth.txt"
-    default = None
-    if recording_value(spec, "intrinsics") is None and k_file.is_file():
-        k = read_matrix(k_file, (4, 4), "depth intrinsics")
-        default = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2])
-    intrinsics = configured_intrinsics(spec, default, str(k_file), "intrinsic/intrinsic_depth.txt not found")
+    intrinsics, intrinsics_file = matrix_intrinsics(spec, k_file, (4, 4), "depth intrinsics",
+                                                    "intrinsic/intrinsic_depth.txt not found")
     return DepthFrameSource(
         dataset=spec.dataset, sequence=spec.sequence, layout="scannet", root=folder, depth_files=files,
         camera_poses=poses, times=None, intrinsics=intrinsics,
-        depth_scale=recording_value(spec, "depth_scale", DEPTH_SCALE), max_depth=recording_value(spec, "max_depth"),
-        up=recording_value(spec, "up", "auto"),
+        **camera_options(spec, DEPTH_SCALE),
         extra={"poses_dir": str((folder / "pose").resolve()), "poses_format": "pose/N.txt (4x4)",
-               "intrinsics_file": str(k_file.resolve()) if default is not None else "recording.intrinsics",
+               "intrinsics_file": intrinsics_file,
                "pose_convention": "camera-to-world"},
         dropped={"non_finite_pose": skipped})
 

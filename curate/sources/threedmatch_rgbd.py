@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CurationError
-from .depth import (DEPTH_OPTIONS, DepthFrameSource, Intrinsics, check_poses, configured_intrinsics, prepare_recording,
-                    recording_value)
+from .depth import (DEPTH_OPTIONS, DepthFrameSource, Intrinsics, camera_options, check_poses,
+                    configured_intrinsics, prepare_recording, recording_value)
 from .registry import SourceType, register
 
 DEPTH_SCALE = 1000.0
@@ -48,6 +48,16 @@ def threedmatch_folders(root: str | Path) -> dict[str, tuple[Path, Path]]:
     return out
 
 
+def matrix_intrinsics(spec, path: Path, shape: tuple[int, int], what: str, hint: str) -> tuple[Intrinsics, str]:
+    """--intrinsics, else fx fy cx cy of the K matrix in `path` (3x3 or 4x4); and where they came from."""
+    default = None
+    if recording_value(spec, "intrinsics") is None and path.is_file():
+        k = read_matrix(path, shape, what)
+        default = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2])
+    source = str(path.resolve()) if default is not None else "recording.intrinsics"
+    return configured_intrinsics(spec, default, str(path), hint), source
+
+
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     if not path.is_file():
         raise CurationError(f"{path}: {what} not found")
@@ -71,18 +81,14 @@ def open_3dmatch_rgbd(spec) -> DepthFrameSource:
     poses = np.stack([read_matrix(p, (4, 4), f"pose of frame {i}") for i, p in enumerate(pose_files)])
     check_poses(poses, [str(p) for p in pose_files])
     k_file = scene / "camera-intrinsics.txt"
-    default = None
-    if recording_value(spec, "intrinsics") is None and k_file.is_file():
-        k = read_matrix(k_file, (3, 3), "camera intrinsics")
-        default = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2])
-    intrinsics = configured_intrinsics(spec, default, str(k_file), "camera-intrinsics.txt not found")
+    intrinsics, intrinsics_file = matrix_intrinsics(spec, k_file, (3, 3), "camera intrinsics",
+                                                    "camera-intrinsics.txt not found")
     return DepthFrameSource(
         dataset=spec.dataset, sequence=spec.sequence, layout="3dmatch-rgbd", root=scene, depth_files=files,
         camera_poses=poses, times=None, intrinsics=intrinsics,
-        depth_scale=recording_value(spec, "depth_scale", DEPTH_SCALE), max_depth=recording_value(spec, "max_depth"),
-        up=recording_value(spec, "up", "auto"),
+        **camera_options(spec, DEPTH_SCALE),
         extra={"frames_dir": str(frames.resolve()), "poses_format": "frame-NNNNNN.pose.txt (4x4)",
-               "intrinsics_file": str(k_file.resolve()) if default is not None else "recording.intrinsics",
+               "intrinsics_file": intrinsics_file,
                "pose_convention": "camera-to-world"})
 
 

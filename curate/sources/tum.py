@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CurationError
-from .depth import (DEPTH_OPTIONS, DepthFrameSource, Intrinsics, check_poses, configured_intrinsics, prepare_recording,
-                    recording_value, sequence_folder, sequence_folders)
+from .depth import (DEPTH_OPTIONS, DepthFrameSource, Intrinsics, camera_options, check_poses,
+                    configured_intrinsics, prepare_recording, sequence_folder, sequence_folders)
 from .poses_io import check_increasing, read_poses
 from .registry import SourceType, register
 from .trajectory import Trajectory
@@ -108,8 +108,7 @@ def open_tum(spec) -> DepthFrameSource:
     return DepthFrameSource(
         dataset=spec.dataset, sequence=spec.sequence, layout="tum", root=folder, depth_files=files,
         camera_poses=trajectory.at(stamps[covered]), times=stamps[covered], intrinsics=intrinsics,
-        depth_scale=recording_value(spec, "depth_scale", DEPTH_SCALE), max_depth=recording_value(spec, "max_depth"),
-        up=recording_value(spec, "up", "auto"),
+        **camera_options(spec, DEPTH_SCALE),
         extra={"depth_list": str((folder / "depth.txt").resolve()), "poses_file": str(poses_file.resolve()),
                "poses_format": "tum", "pose_convention": "camera-to-world, interpolated at the depth stamps"},
         dropped={"outside_trajectory": dropped})
