@@ -38,6 +38,18 @@ def shared_weights() -> Path:
 
 
 @pytest.fixture(scope="session")
+def synthetic_recording(tmp_path_factory) -> Path:
+    """A small synthetic KITTI-layout recording, sequence 00 only, 14 scans of 32 beams (read-only: copy it
+    before damaging it)."""
+    from curate.synth.layouts import write_synthetic
+    from curate.synth.lidar import LidarModel
+
+    root = tmp_path_factory.mktemp("synthetic_recording") / "recording"
+    write_synthetic(root, frames=14, seed=3, sequences=("00",), lidar=LidarModel(beams=32, columns=900))
+    return root
+
+
+@pytest.fixture(scope="session")
 def curated_synthetic(tmp_path_factory) -> Path:
     """A small real curation shared by the training tests (read-only: copy it before damaging it).
 

@@ -18,17 +18,10 @@ from curate.synth.lidar import LidarModel
 FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1"]
 
 
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("bad_input") / "recording"
-    write_synthetic(root, frames=14, seed=3, sequences=("00",), lidar=LidarModel(beams=32, columns=900))
-    return root
-
-
 @pytest.fixture
-def damaged(recording, tmp_path) -> Path:
+def damaged(synthetic_recording, tmp_path) -> Path:
     root = tmp_path / "recording"
-    shutil.copytree(recording, root)
+    shutil.copytree(synthetic_recording, root)
     return root
 
 
@@ -70,9 +63,9 @@ def test_tiny_and_far_scans_fail_or_are_skipped_and_counted(damaged, tmp_path, c
 
 
 @pytest.mark.parametrize("workers", ["0", "-3", "many"])
-def test_workers_must_be_at_least_one_or_auto(recording, tmp_path, capsys, workers):
+def test_workers_must_be_at_least_one_or_auto(synthetic_recording, tmp_path, capsys, workers):
     with pytest.raises(SystemExit) as exit_info:
-        main(["--dataset", "synthetic", "--root", str(recording), "--out", str(tmp_path / "out"), "--workers", workers])
+        main(["--dataset", "synthetic", "--root", str(synthetic_recording), "--out", str(tmp_path / "out"), "--workers", workers])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "argument --workers:" in err and workers in err
@@ -80,11 +73,11 @@ def test_workers_must_be_at_least_one_or_auto(recording, tmp_path, capsys, worke
 
 
 @pytest.mark.parametrize("content", [None, b"not a torch file", b""])
-def test_bad_descriptor_weights_are_one_line(recording, tmp_path, capsys, content):
+def test_bad_descriptor_weights_are_one_line(synthetic_recording, tmp_path, capsys, content):
     weights = tmp_path / "weights.pth"
     if content is not None:
         weights.write_bytes(content)
-    err = one_line_error(capsys, "--dataset", "synthetic", "--root", recording, "--out", tmp_path / "out", *FAST,
+    err = one_line_error(capsys, "--dataset", "synthetic", "--root", synthetic_recording, "--out", tmp_path / "out", *FAST,
                          "--descriptor", "minispinnet", "--descriptor-weights", weights)
     assert f"descriptor minispinnet (--descriptor-weights {weights}):" in err
     assert "Traceback" not in err

@@ -12,25 +12,14 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 from curate.archive import read_manifest
 from curate.cli import main
-from curate.synth.layouts import write_synthetic
-from curate.synth.lidar import LidarModel
 
 FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1"]
 
 
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("lock") / "recording"
-    write_synthetic(root, frames=14, seed=3, sequences=("00",), lidar=LidarModel(beams=32, columns=900))
-    return root
-
-
-def args(recording: Path, out: Path) -> list[str]:
-    return ["--dataset", "synthetic", "--root", str(recording), "--out", str(out), *FAST]
+def args(synthetic_recording: Path, out: Path) -> list[str]:
+    return ["--dataset", "synthetic", "--root", str(synthetic_recording), "--out", str(out), *FAST]
 
 
 def wait_for_holder(lock: Path, proc: subprocess.Popen) -> str:
@@ -42,15 +31,15 @@ def wait_for_holder(lock: Path, proc: subprocess.Popen) -> str:
     raise AssertionError("the first run never took the lock")
 
 
-def test_second_run_on_a_folder_being_written_exits_2(recording, tmp_path, capsys):
+def test_second_run_on_a_folder_being_written_exits_2(synthetic_recording, tmp_path, capsys):
     out = tmp_path / "out"
-    first = subprocess.Popen([sys.executable, "-m", "curate.cli", *args(recording, out)],
+    first = subprocess.Popen([sys.executable, "-m", "curate.cli", *args(synthetic_recording, out)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         holder = wait_for_holder(out / ".lock", first)
         assert holder == f"{first.pid} {socket.gethostname()}"
         capsys.readouterr()
-        assert main(args(recording, out)) == 2
+        assert main(args(synthetic_recording, out)) == 2
         err = capsys.readouterr().err.strip()
         assert err == (f"curate: error: {out} is being written by pid {first.pid} on {socket.gethostname()}; "
                        f"wait for it to finish or use another --out")
@@ -61,15 +50,15 @@ def test_second_run_on_a_folder_being_written_exits_2(recording, tmp_path, capsy
     assert (out / ".lock").read_text() == ""  # released
 
 
-def test_lock_of_a_killed_run_is_taken_over_with_a_warning(recording, tmp_path, capsys):
+def test_lock_of_a_killed_run_is_taken_over_with_a_warning(synthetic_recording, tmp_path, capsys):
     out = tmp_path / "out"
-    first = subprocess.Popen([sys.executable, "-m", "curate.cli", *args(recording, out)],
+    first = subprocess.Popen([sys.executable, "-m", "curate.cli", *args(synthetic_recording, out)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     holder = wait_for_holder(out / ".lock", first)
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
     capsys.readouterr()
-    assert main(args(recording, out)) == 0
+    assert main(args(synthetic_recording, out)) == 0
     err = capsys.readouterr().err
     assert f"taking over the lock of pid {holder.split()[0]}" in err
     assert len(read_manifest(out)[0]) > 0
