@@ -1,7 +1,9 @@
 # The paper's setting (RAP, "Implementation details"): the 10-layer, 512-wide model (71.4 M parameters),
-# 110,000 tokens per GPU and step, Muon 2e-3 for hidden matrices and AdamW 2e-4 for the rest, the
-# learning rates halved after epochs 200, 240, 280, 320, 360, 400 and 500 (the supplement), gradient
-# clipping 0.5, U-shaped time sampling (a = 4). The paper trains ~120k steps on 32 A100 GPUs.
+# 110,000 tokens per GPU and step, gradient clipping 0.5, U-shaped time sampling (a = 4); the optimizer
+# of RAP's released training code: Muon 2e-3 (weight decay 1e-3) for every matrix, AdamW 2e-4 (betas
+# 0.9, 0.95, weight decay 0.01, eps 1e-10) for the rest, the learning rates halved after epochs 400,
+# 550, 700, 850 and 1000 (schedule: paper for the supplement's 200, 240, ..., 500). The paper trains
+# ~120k steps on 32 A100 GPUs.
 # List one curated manifest per dataset; a weight scales how many of its samples an epoch draws.
 data:
   manifests:
@@ -17,9 +19,14 @@ model:
   activation_checkpointing: false
   cuda_bf16: true
 optim:
+  groups: reference      # hidden-only: Muon for the transformer's Linear weights only
   matrix_lr: 2.0e-3
   vector_lr: 2.0e-4
-  milestones_epochs: [200, 240, 280, 320, 360, 400, 500]
+  muon_weight_decay: 1.0e-3
+  adamw_weight_decay: 0.01
+  adamw_betas: [0.9, 0.95]
+  adamw_eps: 1.0e-10
+  schedule: reference    # milestones [400, 550, 700, 850, 1000]; paper: [200, 240, 280, 320, 360, 400, 500]
   lr_decay: 0.5
   warmup_steps: 0        # the paper states none; e.g. 500 for a gentler start
   grad_clip: 0.5
@@ -33,7 +40,7 @@ canonical:
   max_tilt_deg: 10.0
   scale_jitter: [0.9, 1.1]
 loop:
-  epochs: 600
+  epochs: 1100
   max_steps: 120000
   log_every: 20
   val_every: 2000

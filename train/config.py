@@ -74,7 +74,7 @@ class ModelSettings:
 class LoopConfig:
     """The trainer's own settings (the Trainer): length, logging, checkpoints, signals, bad steps and samples."""
 
-    epochs: int = 600  # past the last learning-rate milestone (500)
+    epochs: int = 1100  # past the last learning-rate milestone of the default schedule (1000)
     max_steps: int | None = None  # stop after this many optimizer steps in total (None: run all epochs)
     micro_batches: int = 1  # planner batches per rank and optimizer step (gradient accumulation)
     log_every: int = 10  # steps between train records (JSONL, TensorBoard)

@@ -144,7 +144,7 @@ class Trainer:
         o = config.optim
         self.optimizers = optim_lib.build_optimizer(self.model, o)
         self.schedule = optim_lib.LRSchedule(self.optimizers, steps_per_epoch=self.plan(0).n_steps,
-                                             milestones_epochs=tuple(o.milestones_epochs),
+                                             milestones_epochs=o.milestones,
                                              warmup_steps=o.warmup_steps, gamma=o.lr_decay)
         self.ema = optim_lib.EMA(self.model, o.ema_decay) if o.ema_decay is not None else None
         self.time_sampler = config.flow.build_sampler()

@@ -46,13 +46,60 @@ def train_steps(model, optimizers, schedule, ema, batch, steps: int, first_step:
     return losses
 
 
-def test_rap_10_groups_by_rule():
+def test_rap_10_reference_groups_every_matrix_in_muon_with_rap_hyper_parameters():
+    with torch.device("meta"):
+        model = build_model("rap_10")
+    groups = param_groups(model)  # the default rule
+    assert groups.rule == "reference" and OptimConfig().groups == "reference"
+    names = {group: {name for name, _ in members} for group, members in groups.groups.items()}
+    assert set(names) == {"muon", "adamw"}
+    for name, param in model.named_parameters():  # RAP's rule, parameter by parameter
+        assert name in names["muon" if param.ndim >= 2 else "adamw"], name
+    assert {"encoding_manager.emb_proj.weight", "final_mlp.0.weight", "final_mlp.2.weight", "final_mlp.4.weight",
+            "anchor_part_emb.weight", "transformer_layers.3.self_q_norm.gamma", "transformer_layers.9.global_k_norm.gamma",
+            "transformer_layers.0.self_prenorm.linear.weight", "transformer_layers.0.ff.net.0.proj.weight"} <= names["muon"]
+    assert {"encoding_manager.emb_proj.bias", "final_mlp.0.bias", "transformer_layers.0.ff_norm.weight",
+            "transformer_layers.0.ff_norm.bias", "transformer_layers.0.self_out_proj.bias"} <= names["adamw"]
+    c = MODEL_CONFIGS["rap_10"]
+    d, ff = c.dim, c.ff_hidden
+    per_branch_bias = d + d + 2 * d + d  # timestep MLP (2), AdaLN head, output projection; QKV has none
+    adamw_count = 2 * d + d // 2 + c.depth * (2 * per_branch_bias + 2 * d + 2 * ff + d)  # emb_proj, final_mlp.0, .2 biases
+    counts = groups.counts()
+    assert counts["adamw"][1] == adamw_count and counts["muon"][1] == 71_394_816 - adamw_count
+    assert "reference" in groups.summary()
+
+    optimizers = build_optimizer(model)
+    muon, = optimizers.muon.param_groups
+    assert {id(p) for p in muon["params"]} == {id(p) for _, p in groups.groups["muon"]}
+    assert (muon["name"], muon["lr"], muon["weight_decay"], muon["momentum"], muon["nesterov"], muon["ns_steps"],
+            muon["adjust_lr_fn"]) == ("muon", 2e-3, 1e-3, 0.95, True, 5, "original")
+    adamw, = optimizers.adamw.param_groups
+    assert {id(p) for p in adamw["params"]} == {id(p) for _, p in groups.groups["adamw"]}
+    assert (adamw["name"], adamw["lr"], adamw["weight_decay"], tuple(adamw["betas"]), adamw["eps"]) == \
+        ("adamw", 2e-4, 0.01, (0.9, 0.95), 1e-10)
+
+
+def test_weight_decay_is_decoupled_as_in_muon_with_aux_adam():
+    """A step with zero gradients only decays: p *= 1 - lr * wd (MuonWithAuxAdam's rule, Muon's unscaled lr)."""
+    model = build_model("tiny")
+    optimizers = build_optimizer(model, OptimConfig(matrix_lr=0.1, vector_lr=0.2, muon_weight_decay=0.3,
+                                                    adamw_weight_decay=0.4))
+    before = {name: p.detach().clone() for name, p in model.named_parameters()}
+    for p in model.parameters():
+        p.grad = torch.zeros_like(p)
+    optimizers.step()
+    for name, p in model.named_parameters():
+        factor = 1 - 0.1 * 0.3 if p.ndim >= 2 else 1 - 0.2 * 0.4
+        torch.testing.assert_close(p.detach(), before[name] * factor, msg=name)
+
+
+def test_rap_10_hidden_only_groups_by_module():
     with torch.device("meta"):
         model = build_model("rap_10")
     c = MODEL_CONFIGS["rap_10"]
     d, ff, ts = c.dim, c.ff_hidden, c.timestep_channels
     per_branch = ts * d + d * d + d * 2 * d + d * 3 * d + d * d  # timestep MLP, AdaLN head, QKV, output
-    groups = param_groups(model)
+    groups = param_groups(model, "hidden-only")
     counts = groups.counts()
     assert counts["muon"] == (12 * c.depth, c.depth * (2 * per_branch + d * 2 * ff + ff * d))
     input_dim = 2 * 63 + 21 + c.descriptor_dim
@@ -69,6 +116,28 @@ def test_rap_10_groups_by_rule():
     assert len(set().union(*names.values())) == sum(len(v) for v in names.values()) == len(list(model.parameters()))
     summary = groups.summary()
     assert "muon" in summary and "70,778,880" in summary
+    optimizers = build_optimizer(model, OptimConfig(groups="hidden-only"))
+    decay = {g["name"]: g["weight_decay"] for g in optimizers.param_groups()}
+    assert decay == {"muon": 1e-3, "adamw_matrix": 0.01, "adamw_vector": 0.0}
+
+
+def test_named_schedules_and_an_explicit_list():
+    assert OptimConfig().milestones == (400, 550, 700, 850, 1000)  # RAP's code, the default
+    assert OptimConfig(schedule="paper").milestones == (200, 240, 280, 320, 360, 400, 500)
+    assert OptimConfig(schedule="paper", milestones_epochs=[]).milestones == ()
+    with pytest.raises(ValueError, match="schedule"):
+        OptimConfig(schedule="supplement")
+    with pytest.raises(ValueError, match="groups"):
+        OptimConfig(groups="all")
+
+
+def test_a_state_of_another_grouping_is_refused():
+    model = build_model("tiny")
+    state = build_optimizer(model, OptimConfig(groups="hidden-only")).state_dict()
+    with pytest.raises(ValueError, match="optim.groups=hidden-only, this run has optim.groups=reference"):
+        build_optimizer(model).load_state_dict(state)
+    legacy = {"muon": state["muon"], "adamw": state["adamw"]}  # written before the rule was recorded
+    build_optimizer(model, OptimConfig(groups="hidden-only")).load_state_dict(legacy)
 
 
 def test_a_2d_parameter_without_a_rule_is_refused():
@@ -78,7 +147,9 @@ def test_a_2d_parameter_without_a_rule_is_refused():
             self.table = nn.Parameter(torch.zeros(3, 4))
 
     with pytest.raises(ValueError, match="table"):
-        param_groups(nn.Sequential(nn.Linear(4, 4), Odd()))
+        param_groups(nn.Sequential(nn.Linear(4, 4), Odd()), "hidden-only")
+    with pytest.raises(ValueError, match="2-D parameters only"):
+        param_groups(nn.Conv2d(2, 2, 3))
 
 
 def test_muon_and_adamw_steps_reduce_the_loss():
@@ -115,7 +186,7 @@ def test_schedule_halves_at_milestone_epochs_after_warmup():
     muon = [lrs["muon"] for lrs in seen]
     expected = [0.25, 0.5, 0.75, 1, 1, 1, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.25, 0.25]
     np.testing.assert_allclose(muon, np.array(expected) * 1e-2)
-    np.testing.assert_allclose([lrs["adamw_vector"] for lrs in seen], np.array(expected) * 1e-3)
+    np.testing.assert_allclose([lrs["adamw"] for lrs in seen], np.array(expected) * 1e-3)
     assert schedule.factor(10**6) == 0.25
     with pytest.raises(ValueError, match="milestones"):
         LRSchedule(optimizers, steps_per_epoch=3, milestones_epochs=(4, 2))
@@ -150,7 +221,7 @@ def test_state_round_trip_resumes_exactly():
     def fresh():
         torch.manual_seed(0)
         model = build_model("tiny")
-        optimizers = build_optimizer(model, OptimConfig(weight_decay=0.01))
+        optimizers = build_optimizer(model, OptimConfig(adamw_weight_decay=0.02))
         schedule = LRSchedule(optimizers, steps_per_epoch=2, milestones_epochs=(1, 2), warmup_steps=2)
         return model, optimizers, schedule, EMA(model, decay=0.9)
 
@@ -169,7 +240,7 @@ def test_state_round_trip_resumes_exactly():
     resumed_schedule.load_state_dict(state["schedule"])
     resumed_ema.load_state_dict(state["ema"])
     assert resumed_schedule.last_step == 3 and resumed_optimizers.learning_rates() == {
-        name: lr for name, lr in zip(("muon", "adamw_matrix", "adamw_vector"),
+        name: lr for name, lr in zip(("muon", "adamw"),
                                      [g["base_lr"] * schedule.factor(3) for g in optimizers.param_groups()])}
     continued = train_steps(resumed, resumed_optimizers, resumed_schedule, resumed_ema, batch, steps=4, first_step=3)
     assert continued == reference

@@ -22,7 +22,10 @@ MANIFEST = ["data.manifests=[{path: some/manifest.parquet}]"]
 def test_defaults_are_the_papers_setting():
     config = load_config(None, MANIFEST)
     assert (config.optim.matrix_lr, config.optim.vector_lr, config.optim.grad_clip) == (2e-3, 2e-4, 0.5)
-    assert config.optim.milestones_epochs == [200, 240, 280, 320, 360, 400, 500]
+    assert config.optim.groups == "reference" and config.optim.milestones == (400, 550, 700, 850, 1000)
+    assert (config.optim.muon_weight_decay, config.optim.adamw_weight_decay) == (1e-3, 0.01)
+    assert config.optim.adamw_betas == (0.9, 0.95) and config.optim.adamw_eps == 1e-10
+    assert config.loop.epochs > config.optim.milestones[-1]
     assert config.data.max_tokens == 110_000 and config.model.name == "rap_10"
     assert config.flow.time_sampler == "u_shaped" and config.flow.u_shaped_a == 4.0
 
@@ -59,6 +62,9 @@ def test_file_and_overrides_are_typed_and_round_trip(tmp_path):
     (["canonical.rotation=random"], "canonical"),
     (["optim.adamw_betas=[0.9]"], "optim.adamw_betas"),
     (["optim.milestones_epochs=[10, 5]"], "optim.milestones_epochs"),
+    (["optim.groups=all"], "optim.groups"),
+    (["optim.schedule=supplement"], "optim.schedule"),
+    (["optim.weight_decay=0.1"], "optim.weight_decay"),
     (["loop=3"], "loop"),
     (["loop.max_steps.x=3"], "loop.max_steps"),
     (["device=tpu"], "device"),
