@@ -33,7 +33,7 @@ from safetensors.torch import save as save_safetensors
 from . import __version__
 from .atomic_io import atomic_write, write_atomic
 from .layers import fourier_dim
-from .model import MODEL_CONFIGS, ModelConfig, RAPModel
+from .model import KEYPOINTS_ONLY, MODEL_CONFIGS, ModelConfig, RAPModel
 from .safe_load import safe_torch_load
 
 FORMATS = ("native", "rap")
@@ -177,7 +177,10 @@ def check_architecture(found: ModelConfig, expected: ModelConfig, source: str) -
 
 
 def check_descriptor(config: ModelConfig, name: str, dim: int) -> None:
-    """Raise when data with descriptor `name` of `dim` channels does not fit a model trained with `config`."""
+    """Raise when data with descriptor `name` of `dim` channels does not fit a model trained with `config`.
+    A keypoints-only model takes any data (it ignores the descriptors)."""
+    if config.keypoints_only:
+        return
     if name != config.descriptor_name or dim != config.descriptor_dim:
         raise CheckpointError(
             f"model {config.name!r} was trained on descriptor {config.descriptor_name!r} "
@@ -220,15 +223,16 @@ def infer_config(state_dict: dict[str, torch.Tensor], source: str = "state dict"
     _, timestep_channels = shape("transformer_layers.0.self_prenorm.timestep_embedder.linear_1.weight")
     frequencies = ModelConfig.fourier_frequencies  # the dataclass default
     descriptor_dim = input_width - 2 * fourier_dim(3, frequencies) - fourier_dim(1, frequencies)
-    if descriptor_dim <= 0:
-        raise CheckpointError(f"{source}: emb_proj input width {input_width} leaves no room for descriptors")
+    if descriptor_dim < 0:
+        raise CheckpointError(f"{source}: emb_proj input width {input_width} is below the 147 coordinate channels")
     architecture = dict(depth=max(layer_ids) + 1, dim=dim, heads=heads, ff_hidden=ff_hidden,
                         timestep_channels=timestep_channels)
     name = next((named.name for named in MODEL_CONFIGS.values()
                  if all(getattr(named, field) == value for field, value in architecture.items())), "imported")
     try:
         return ModelConfig(name=name, descriptor_dim=descriptor_dim,
-                           descriptor_name=_RELEASED_DESCRIPTOR.get(descriptor_dim, "unknown"), **architecture)
+                           descriptor_name=KEYPOINTS_ONLY if descriptor_dim == 0
+                           else _RELEASED_DESCRIPTOR.get(descriptor_dim, "unknown"), **architecture)
     except ValueError as error:
         raise CheckpointError(f"{source}: inferred architecture is invalid: {error}") from None
 

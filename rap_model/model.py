@@ -8,7 +8,7 @@ State-dict keys equal the public RAP code's (without its `flow_model.` prefix, w
 `rap_model.checkpoint` adds on export):
 
     anchor_part_emb.weight                               (2, dim)
-    encoding_manager.emb_proj.{weight,bias}              (dim, 147 + D), (dim,)
+    encoding_manager.emb_proj.{weight,bias}              (dim, 147 + D), (dim,); D = 0: keypoints only
     transformer_layers.N.{self,global}_prenorm.timestep_embedder.linear_1.{weight,bias}
     transformer_layers.N.{self,global}_prenorm.timestep_embedder.linear_2.{weight,bias}
     transformer_layers.N.{self,global}_prenorm.linear.{weight,bias}
@@ -34,6 +34,10 @@ from torch.utils.checkpoint import checkpoint
 from .attention import varlen_attention
 from .layers import AlternatingAttentionBlock, AttentionFn, InputEncoder
 
+# descriptor_name of a model without local descriptors (descriptor_dim 0, the paper's ablation [D]):
+# conditioned on keypoint coordinates only; it ignores whatever features it is given.
+KEYPOINTS_ONLY = "none"
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -55,8 +59,12 @@ class ModelConfig:
         for field in ("depth", "dim", "heads", "ff_hidden", "descriptor_dim", "fourier_frequencies",
                       "timestep_channels"):
             value = getattr(self, field)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"ModelConfig {self.name!r}: {field} must be a positive integer, got {value!r}")
+            minimum = 0 if field == "descriptor_dim" else 1
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+                raise ValueError(f"ModelConfig {self.name!r}: {field} must be an integer >= {minimum}, got {value!r}")
+        if (self.descriptor_dim == 0) != (self.descriptor_name == KEYPOINTS_ONLY):
+            raise ValueError(f"ModelConfig {self.name!r}: descriptor_dim 0 (keypoints only) goes with descriptor_name "
+                             f"{KEYPOINTS_ONLY!r} and only with it, got {self.descriptor_dim} and {self.descriptor_name!r}")
         if self.dim % self.heads != 0:
             raise ValueError(f"ModelConfig {self.name!r}: dim {self.dim} is not divisible by heads {self.heads}")
         if self.dim % 2 != 0 or self.timestep_channels % 2 != 0:
@@ -65,6 +73,10 @@ class ModelConfig:
     @property
     def head_dim(self) -> int:
         return self.dim // self.heads
+
+    @property
+    def keypoints_only(self) -> bool:
+        return self.descriptor_dim == 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -97,7 +109,8 @@ MODEL_CONFIGS: dict[str, ModelConfig] = {
 def build_model(name: str, **overrides) -> "RAPModel":
     """The model of the named config, with fields replaced by `overrides` (e.g. descriptor_dim=33).
 
-    Overriding `dim` without `ff_hidden` keeps the 4 * dim feed-forward width.
+    Overriding `dim` without `ff_hidden` keeps the 4 * dim feed-forward width; `descriptor_dim=0`
+    without `descriptor_name` makes a keypoints-only model (KEYPOINTS_ONLY).
     """
     return RAPModel(build_model_config(name, **overrides))
 
@@ -108,6 +121,8 @@ def build_model_config(name: str, **overrides) -> ModelConfig:
         raise ValueError(f"unknown model config {name!r}; available: {', '.join(MODEL_CONFIGS)}")
     if "dim" in overrides and "ff_hidden" not in overrides:
         overrides["ff_hidden"] = 4 * overrides["dim"]
+    if overrides.get("descriptor_dim") == 0 and "descriptor_name" not in overrides:
+        overrides["descriptor_name"] = KEYPOINTS_ONLY
     try:
         return dataclasses.replace(MODEL_CONFIGS[name], **overrides)
     except TypeError as error:
@@ -247,6 +262,8 @@ class RAPModel(nn.Module):
         `forward` binds packed varlen attention; a padded layout (bench/model.py) binds masked
         dense attention to the same weights. t (B,) per sample, token_sample (T,) its index per token.
         """
+        if self.config.keypoints_only:
+            features = features[:, :0]
         autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.cuda_bf16 and x_t.is_cuda)
         with autocast:
             hidden = self.encoding_manager(x_t.float(), cond.float(), token_scale.float(), features.float())
@@ -272,7 +289,10 @@ class RAPModel(nn.Module):
         num_tokens = x_t.shape[0]
         if cond.shape != x_t.shape:
             raise ValueError(f"cond must be (T, 3) = {tuple(x_t.shape)}, got {tuple(cond.shape)}")
-        if features.shape != (num_tokens, self.config.descriptor_dim):
+        if self.config.keypoints_only:  # any descriptor is ignored; the rows must still be the tokens
+            if features.dim() != 2 or features.shape[0] != num_tokens:
+                raise ValueError(f"features must be (T, D) with T = {num_tokens}, got {tuple(features.shape)}")
+        elif features.shape != (num_tokens, self.config.descriptor_dim):
             raise ValueError(f"features must be (T, descriptor_dim) = ({num_tokens}, {self.config.descriptor_dim}) "
                              f"for model {self.config.name!r} ({self.config.descriptor_name}), "
                              f"got {tuple(features.shape)}")

@@ -142,7 +142,7 @@ def _check_descriptor(model: torch.nn.Module, dim: int, name: str | None) -> Non
         raise ValueError(f"model {type(model).__name__} has no .config; register() needs a RAPModel")
     if name is not None:
         check_descriptor(config, name, dim)
-    elif dim != config.descriptor_dim:
+    elif dim != config.descriptor_dim and not config.keypoints_only:
         raise ValueError(
             f"model {config.name!r} was trained on {config.descriptor_dim}-d descriptors "
             f"({config.descriptor_name!r}) but the given features are {dim}-d"

@@ -43,6 +43,7 @@ from .optim import OptimConfig
 from .validate import ValidationConfig
 
 # Fields of rap_model's ModelConfig that a config may not override: the data sets the descriptor.
+# (model.descriptor_dim: 0 replaces the data's descriptor by none.)
 _DATA_DEFINED_MODEL_FIELDS = ("name", "descriptor_dim", "descriptor_name")
 
 
@@ -51,18 +52,22 @@ class ModelSettings:
     """Which rap_model.model config to train (its descriptor comes from the data) and how the trainer runs it."""
 
     name: str = "rap_10"  # a rap_model.model.MODEL_CONFIGS entry
-    overrides: dict[str, Any] = field(default_factory=dict)  # ModelConfig fields, e.g. {depth: 12}
+    overrides: dict[str, Any] = field(default_factory=dict)  # ModelConfig fields, e.g. {depth: 8} (ablation [E])
+    # null: the data's descriptor; 0: keypoints only, no local descriptors (the paper's ablation [D])
+    descriptor_dim: int | None = None
     activation_checkpointing: bool = False
     attention_backend: AttentionBackend = "auto"  # rap_model.attention
     cuda_bf16: bool = True  # bf16 autocast of the trunk on CUDA (the output head stays fp32)
 
     def __post_init__(self):
+        check(self.descriptor_dim in (None, 0), "descriptor_dim",
+              f"must be null (the data's descriptor) or 0 (keypoints only), got {self.descriptor_dim}")
         check(self.name in MODEL_CONFIGS, "name",
               f"unknown model {self.name!r}; available: {', '.join(MODEL_CONFIGS)}")
         known = {f.name for f in dataclasses.fields(ModelConfig)} - set(_DATA_DEFINED_MODEL_FIELDS)
         for key in self.overrides:
             check(key not in _DATA_DEFINED_MODEL_FIELDS, f"overrides.{key}",
-                  "is set by the data (the manifests' descriptor) or by model.name, not by an override")
+                  "is set by the data (the manifests' descriptor), model.descriptor_dim or model.name, not by an override")
             check(key in known, f"overrides.{key}", f"not a model field; known: {', '.join(sorted(known))}")
         try:  # the overridden values, as build_model takes them (descriptor fields aside)
             build_model_config(self.name, **self.overrides)

@@ -116,11 +116,13 @@ class Trainer:
                                            on_bad_sample="fail", verify_checksums=config.data.verify_checksums)
         self.val_order = seeding.rng(config.seed, _VAL_ORDER_STREAM).permutation(len(self.val_index))
 
-        # Model: the descriptor comes from the data; the initial weights from the seed (DDP then
-        # broadcasts rank 0's anyway). Training draws nothing else from the global generators.
+        # Model: the descriptor comes from the data (none for a keypoints-only model, which ignores the
+        # data's); the initial weights from the seed (DDP then broadcasts rank 0's anyway). Training
+        # draws nothing else from the global generators.
         torch.manual_seed(config.seed)
-        self.model = build_model(config.model.name, descriptor_dim=self.index.descriptor_dim,
-                                 descriptor_name=self.index.descriptor_name, **config.model.overrides)
+        descriptor = ({"descriptor_dim": 0} if config.model.descriptor_dim == 0 else
+                      {"descriptor_dim": self.index.descriptor_dim, "descriptor_name": self.index.descriptor_name})
+        self.model = build_model(config.model.name, **descriptor, **config.model.overrides)
         self.init_info = self._init_weights(config.init_from) if config.init_from else None
         self.model.attention_backend = config.model.attention_backend
         self.model.cuda_bf16 = config.model.cuda_bf16

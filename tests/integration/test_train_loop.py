@@ -266,7 +266,7 @@ def test_config_errors_are_one_line_naming_the_key(curated_synthetic, tmp_path, 
     assert capsys.readouterr().err.startswith("rap-train: error: config key model.attention_backend: attention backend "
                                               "'torch_varlen' cannot run here")
     assert train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "m"), "model.overrides={depth: 0}"]) == 2
-    assert "config key model.overrides: ModelConfig 'tiny': depth must be a positive integer" in capsys.readouterr().err
+    assert "config key model.overrides: ModelConfig 'tiny': depth must be an integer >= 1" in capsys.readouterr().err
 
 
 def test_data_that_cannot_train_and_checkpoints_that_do_not_fit_exit_2(curated_synthetic, reference, tmp_path, capsys):

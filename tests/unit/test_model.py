@@ -74,11 +74,26 @@ def test_build_model_overrides():
     ("nope", {}, "unknown model config"),
     ("tiny", {"colour": 1}, "bad override"),
     ("tiny", {"heads": 5}, "not divisible"),
-    ("tiny", {"depth": 0}, "positive integer"),
+    ("tiny", {"depth": 0}, "integer >= 1"),
+    ("tiny", {"descriptor_dim": -1}, "integer >= 0"),
+    ("tiny", {"descriptor_dim": 0, "descriptor_name": "fpfh"}, "descriptor_dim 0 .keypoints only. goes with"),
+    ("tiny", {"descriptor_name": "none"}, "descriptor_dim 0 .keypoints only. goes with"),
 ])
 def test_build_model_rejects_bad_configs(name, overrides, message):
     with pytest.raises(ValueError, match=message):
         build_model(name, **overrides)
+
+
+def test_a_keypoints_only_model_has_no_descriptor_inputs_and_ignores_features():
+    model = build_model("tiny", descriptor_dim=0)
+    assert model.config.keypoints_only and model.config.descriptor_name == "none"
+    assert model.encoding_manager.emb_proj.weight.shape == (64, 147)
+    inputs = example_inputs([[7, 5]], descriptor_dim=33)
+    with torch.no_grad():
+        with_features = model(**inputs)
+        assert torch.equal(with_features, model(**{**inputs, "features": inputs["features"][:, :0]}))
+    with pytest.raises(ValueError, match="features must be .T, D. with T = 12"):
+        model(**{**inputs, "features": inputs["features"][:5]})
 
 
 def test_config_from_dict_rejects_unknown_fields():
