@@ -4,12 +4,15 @@
 # 0.9, 0.95, weight decay 0.01, eps 1e-10) for the rest, the learning rates halved after epochs 400,
 # 550, 700, 850 and 1000 (schedule: paper for the supplement's 200, 240, ..., 500). The paper trains
 # ~120k steps on 32 A100 GPUs.
-# List one curated manifest per dataset; a weight scales how many of its samples an epoch draws.
+# List one curated manifest per dataset; a weight scales how many of its samples an epoch draws. An entry
+# may set its own data rules (train.augment): rotation (yaw_tilt | so3 | none), max_tilt_deg, scale_jitter,
+# sample_limit (per epoch); unset, object data (modelnet40) trains in SO(3), the rest as `canonical` says.
 data:
   manifests:
     - {path: data/curated/kitti, weight: 1.0}
     # - {path: data/curated/nuscenes, weight: 1.0}
     # - {path: data/curated/3dmatch, weight: 2.0}
+    # - {path: data/curated/modelnet40, weight: 1.0, sample_limit: 5000}
   max_tokens: 110000
   oversize: crop
   loader_workers: 6

@@ -7,12 +7,13 @@
   manifests whose descriptors differ (a model takes one descriptor) and exposes the descriptor
   name and dimension for the model config. Arrays stay in the shards.
 - `DatasetMixture`: per-manifest weights; an epoch draws round(weight * n) samples of a manifest of
-  n samples (whole copies for weights above 1, plus a subset drawn without replacement), seeded by
-  (seed, epoch, manifest).
+  n samples, at most its sample limit (whole copies for weights above 1, plus a subset drawn without
+  replacement), seeded by (seed, epoch, manifest). The per-manifest rules (sample limits, rotations,
+  scale jitter) are `train.augment`'s.
 - `ManifestDataset`: map-style over `LoadRequest`s (epoch, sample, crop_tokens, draw). Each process
   (DataLoader worker) reads a sample through its own `curate.archive.SampleReader` (one positioned
   read; a shard's sha256 is checked the first time the process reads from it), decodes it, crops it
-  if asked and canonicalizes it, in train mode with random rotations and scale jitter drawn from
+  if asked and canonicalizes it with its manifest's config, in train mode with random rotations and scale jitter drawn from
   (seed, epoch, sample, draw): the same whatever the number of workers or ranks.
   A corrupt shard or sample is skipped with a `BadSampleWarning` and counted in the batch, or
   raised (on_bad_sample="fail"); a shard that failed once is not read again by that process.
@@ -41,6 +42,7 @@ from curate.archive import ArchiveError, Sample, SampleReader, decode_sample, ma
 from rap_model import seeding
 from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, pack_samples
 
+from .augment import DatasetRules
 from .errors import TrainDataError, check
 from .planner import EpochPlan, PlannerConfig, crop_view_sizes
 
@@ -61,14 +63,15 @@ class BadSampleWarning(UserWarning):
 # Config
 
 
-@dataclass(frozen=True)
-class ManifestSource:
-    """One curated dataset: its manifest (file or folder) and its weight in the mixture."""
+@dataclass(frozen=True, kw_only=True)
+class ManifestSource(DatasetRules):
+    """One curated dataset: its manifest (file or folder), its weight in the mixture, its data rules."""
 
     path: str
     weight: float = 1.0
 
     def __post_init__(self):
+        super().__post_init__()
         check(self.weight > 0, "weight", f"must be positive, got {self.weight}")
 
 
@@ -205,10 +208,15 @@ def _single_descriptor(path: Path, table) -> tuple[str, int, str | None]:
 class DatasetMixture:
     """Per-manifest weights over a SampleIndex: which samples an epoch trains on."""
 
-    def __init__(self, index: SampleIndex, weights: Sequence[float] | None = None, seed: int = 0):
+    def __init__(self, index: SampleIndex, weights: Sequence[float] | None = None, seed: int = 0,
+                 limits: Sequence[int | None] | None = None):
         weights = [1.0] * len(index.manifests) if weights is None else [float(w) for w in weights]
-        if len(weights) != len(index.manifests):
-            raise ValueError(f"DatasetMixture: {len(weights)} weights for {len(index.manifests)} manifests")
+        limits = [None] * len(index.manifests) if limits is None else list(limits)
+        for name, values in (("weights", weights), ("limits", limits)):
+            if len(values) != len(index.manifests):
+                raise ValueError(f"DatasetMixture: {len(values)} {name} for {len(index.manifests)} manifests")
+        if any(limit is not None and limit < 1 for limit in limits):
+            raise ValueError(f"DatasetMixture: sample limits must be >= 1 or None, got {limits}")
         for path, w in zip(index.manifests, weights):
             if not (np.isfinite(w) and w >= 0):
                 raise ValueError(f"DatasetMixture: weight of {path} must be finite and >= 0, got {w}")
@@ -218,7 +226,9 @@ class DatasetMixture:
         self.weights = tuple(weights)
         self.seed = seed
         self._members = [index.source_samples(s) for s in range(len(index.manifests))]
-        self.counts = tuple(int(round(w * len(m))) for w, m in zip(weights, self._members))
+        self.limits = tuple(limits)
+        counts = [int(round(w * len(m))) for w, m in zip(weights, self._members)]
+        self.counts = tuple(c if limit is None else min(c, limit) for c, limit in zip(counts, limits))
         if sum(self.counts) == 0:
             raise TrainDataError("DatasetMixture: the weights draw no samples")
 
@@ -244,6 +254,7 @@ class DatasetMixture:
                 f"  {path}: {', '.join(self.index.datasets[source]) or '-'}: {len(members)} samples, "
                 f"{int(self.index.tokens[members].sum()):,} tokens, weight {self.weights[source]:g} "
                 f"-> {self.counts[source]} per epoch"
+                + ("" if self.limits[source] is None else f" (limit {self.limits[source]})")
             )
         return "\n".join(lines)
 
@@ -283,7 +294,7 @@ class ManifestDataset(Dataset):
         index: SampleIndex,
         *,
         train: bool = True,
-        canonical: CanonicalConfig = CanonicalConfig(),
+        canonical: CanonicalConfig | Sequence[CanonicalConfig] = CanonicalConfig(),
         seed: int = 0,
         on_bad_sample: str = "skip",
         verify_checksums: bool = True,
@@ -294,7 +305,12 @@ class ManifestDataset(Dataset):
             raise ValueError(f"ManifestDataset: seed must be a non-negative integer, got {seed!r}")
         self.index = index
         self.train = train
-        self.canonical = canonical
+        # one config, or one per manifest (train.augment.source_canonicals)
+        self.canonicals = ((canonical,) * len(index.manifests) if isinstance(canonical, CanonicalConfig)
+                           else tuple(canonical))
+        if len(self.canonicals) != len(index.manifests):
+            raise ValueError(f"ManifestDataset: {len(self.canonicals)} canonical configs for "
+                             f"{len(index.manifests)} manifests")
         self.seed = seed
         self.on_bad_sample = on_bad_sample
         # Readers pickle as their paths and open files lazily, in whichever process reads.
@@ -343,8 +359,9 @@ class ManifestDataset(Dataset):
         stored = self.open(request.sample)
         rng = seeding.rng(self.seed, _AUGMENT_STREAM, request.epoch, request.sample, request.draw)
         keypoints, features = _views(stored, request.crop_tokens, rng)
+        config = self.canonicals[int(self.index.source[request.sample])]
         try:
-            return canonicalize(keypoints, features, stored.poses, train=self.train, config=self.canonical, rng=rng)
+            return canonicalize(keypoints, features, stored.poses, train=self.train, config=config, rng=rng)
         except ValueError as error:
             raise ArchiveError(f"{self.index.manifests[int(self.index.source[request.sample])]}: sample {stored.key}: "
                                f"cannot canonicalize: {error}") from None

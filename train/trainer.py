@@ -58,6 +58,7 @@ from . import optim as optim_lib
 from .checkpoint import (Counters, Position, check_resumable, checkpoint_dir, checkpoint_path, new_state,
                          prune_checkpoints, rng_state, save_state, set_rng_state)
 from .config import TrainConfig, dump_config
+from .augment import rules_summary, source_canonicals
 from .data import DatasetMixture, ManifestDataset, PlanBatchSampler, SampleIndex, build_loader
 from .distributed import Distributed, StopSignals, requeue_slurm_job
 from .errors import TrainConfigError, TrainDataError
@@ -108,8 +109,11 @@ class Trainer:
         self.index = SampleIndex.from_manifests(manifests, split="train")
         if len(self.index) == 0:
             raise TrainDataError(f"no training samples (split 'train') in {', '.join(manifests)}")
-        self.mixture = DatasetMixture(self.index, [m.weight for m in config.data.manifests], seed=config.seed)
-        self.dataset = ManifestDataset(self.index, train=True, canonical=config.canonical, seed=config.seed,
+        sources = config.data.manifests
+        self.mixture = DatasetMixture(self.index, [m.weight for m in sources], seed=config.seed,
+                                      limits=[m.sample_limit for m in sources])
+        self.canonicals = source_canonicals(sources, self.index.manifests, self.index.datasets, config.canonical)
+        self.dataset = ManifestDataset(self.index, train=True, canonical=self.canonicals, seed=config.seed,
                                        on_bad_sample=loop.on_bad_sample, verify_checksums=config.data.verify_checksums)
         self.val_index = SampleIndex.from_manifests(manifests, split="val")
         self.val_dataset = ManifestDataset(self.val_index, train=False, canonical=config.canonical, seed=config.seed,
@@ -162,6 +166,7 @@ class Trainer:
         self.local_tokens = 0
         self.log = RunLog(self.out_dir, enabled=dist.is_main, tensorboard=loop.tensorboard)
         self.say(self.mixture.summary())
+        self.say(rules_summary(self.index.manifests, self.canonicals))
         self.say(self.optimizers.groups.summary())
         if self.init_info is not None:
             self.say(f"initialised from {config.init_from} ({self.init_info['form']}, {self.init_info['weights']} "

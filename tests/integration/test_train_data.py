@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from curate.archive import ArchiveError, ShardWriter, encode_sample, read_manifest, sample_row, write_manifest
-from rap_model.canonical import canonicalize
+from rap_model.canonical import CanonicalConfig, canonicalize
 from rap_model.geometry import invert_transform, uniform_rotation
 from train.data import (
     BadSampleWarning,
@@ -23,6 +23,7 @@ from train.data import (
     build_loader,
     collate_samples,
 )
+from train.augment import DatasetRules, source_canonicals
 from train.planner import PlannerConfig, TokenBudgetPlanner, crop_view_sizes
 
 RUN_INFO = {"config": {}, "seed": 0, "version": "0.1.0"}
@@ -138,6 +139,72 @@ def test_mixture_draws_round_weight_times_size_per_manifest(tmp_path):
         DatasetMixture(SampleIndex.from_manifests([a]), [1, 1])
     with pytest.raises(ValueError, match="finite and >= 0"):
         DatasetMixture(index, [1, -1])
+
+
+def test_a_sample_limit_caps_a_manifests_draws_with_a_fresh_subset_each_epoch(tmp_path):
+    a = write_archive(tmp_path / "a", 10, dataset="alpha")
+    b = write_archive(tmp_path / "b", 6, dataset="beta", seed=1)
+    index = SampleIndex.from_manifests([a, b])
+    mixture = DatasetMixture(index, [1.0, 2.0], seed=4, limits=[4, None])
+    assert mixture.counts == (4, 12)  # min(round(weight * n), limit)
+    draws = [mixture.epoch_samples(epoch) for epoch in range(5)]
+    for ids in draws:
+        from_a = ids[index.source[ids] == 0]
+        assert len(from_a) == 4 and len(set(from_a)) == 4
+        assert len(ids[index.source[ids] == 1]) == 12
+    assert len({tuple(ids[index.source[ids] == 0]) for ids in draws}) > 1
+    np.testing.assert_array_equal(DatasetMixture(index, [1.0, 2.0], seed=4, limits=[4, None]).epoch_samples(3),
+                                  draws[3])
+    assert DatasetMixture(index, [0.2, 1.0], limits=[4, 100]).counts == (2, 6)  # a limit above the draw: no change
+    assert "-> 4 per epoch (limit 4)" in mixture.summary()
+    with pytest.raises(ValueError, match="sample limits must be >= 1"):
+        DatasetMixture(index, [1, 1], limits=[0, None])
+    with pytest.raises(ValueError, match="1 limits for 2 manifests"):
+        DatasetMixture(index, [1, 1], limits=[3])
+
+
+def _rotations(dataset: ManifestDataset, samples) -> list[np.ndarray]:
+    """Each view's training rotation (the canonical similarity's linear part times the scale)."""
+    out = []
+    for sample in samples:
+        canonical = dataset.load(LoadRequest(0, int(sample), None, 0))
+        out += [t[:3, :3] * canonical.scale for t in canonical.canonical_from_view]
+    return out
+
+
+def test_each_manifest_is_augmented_by_its_own_rules(tmp_path):
+    objects = write_archive(tmp_path / "objects", 6, dataset="modelnet40")
+    scans = write_archive(tmp_path / "scans", 6, dataset="kitti", seed=1)
+    flat = write_archive(tmp_path / "flat", 6, dataset="kitti", seed=2)
+    index = SampleIndex.from_manifests([objects, scans, flat])
+    rules = [DatasetRules(), DatasetRules(), DatasetRules(max_tilt_deg=0.0, scale_jitter=(2.0, 2.0))]
+    canonicals = source_canonicals(rules, index.manifests, index.datasets, CanonicalConfig())
+    assert [c.rotation for c in canonicals] == ["so3", "yaw_tilt", "yaw_tilt"]
+    dataset = ManifestDataset(index, canonical=canonicals, seed=5)
+    tilt_bound = np.cos(np.deg2rad(10.0)) ** 2  # R = Rz(yaw) Ry(pitch) Rx(roll): R_zz = cos(pitch) cos(roll)
+    so3 = _rotations(dataset, index.source_samples(0))
+    assert min(r[2, 2] for r in so3) < 0.5  # objects: any orientation (R_zz uniform in [-1, 1] for SO(3))
+    yaw_tilt = _rotations(dataset, index.source_samples(1))
+    assert all(r[2, 2] >= tilt_bound - 1e-9 for r in yaw_tilt)
+    assert max(abs(r[0, 1]) for r in yaw_tilt) > 0.5  # yaw spans the circle
+    yaw_only = _rotations(dataset, index.source_samples(2))
+    assert all(abs(r[2, 2] - 1) < 1e-9 for r in yaw_only)
+    for r in so3 + yaw_tilt + yaw_only:
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+    # The jitter of the third manifest is exactly 2: twice the deterministic scale (a yaw keeps the extent
+    # of no point, so compare the anchors' rotated extents rather than eval mode's).
+    sample = int(index.source_samples(2)[0])
+    loaded = dataset.load(LoadRequest(0, sample, None, 0))
+    stored = dataset.open(sample)
+    anchor = stored.views()[loaded.anchor_view].keypoints.astype(np.float64)
+    rotation = loaded.canonical_from_view[loaded.anchor_view][:3, :3] * loaded.scale
+    extent = np.abs((anchor - anchor.mean(axis=0)) @ rotation.T).max()
+    assert loaded.scale == pytest.approx(2.0 * 1.5 * extent, rel=1e-9)
+    # Seeded: the same rules, seed and request give the same sample.
+    again = ManifestDataset(index, canonical=canonicals, seed=5)
+    np.testing.assert_array_equal(again.load(LoadRequest(0, sample, None, 0)).cond, loaded.cond)
+    with pytest.raises(ValueError, match="2 canonical configs for 3 manifests"):
+        ManifestDataset(index, canonical=canonicals[:2])
 
 
 # --- dataset and augmentation ---------------------------------------------------------------------

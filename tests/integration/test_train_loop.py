@@ -301,3 +301,13 @@ def test_a_bug_in_the_training_path_keeps_its_traceback(curated_synthetic, tmp_p
     assert result.returncode == 1, result.stderr
     assert "Traceback (most recent call last)" in result.stderr and "KeyError: 'boom'" in result.stderr
     assert "rap-train: error" not in result.stderr
+
+
+def test_a_manifests_rules_reach_the_run(curated_synthetic, tmp_path, capsys):
+    run = tmp_path / "rules"
+    entry = f"data.manifests=[{{path: {curated_synthetic}, sample_limit: 3, rotation: so3, scale_jitter: [1, 1]}}]"
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, run), entry, "loop.max_steps=2"]) == 0
+    out = capsys.readouterr().out
+    assert "-> 3 per epoch (limit 3)" in out and "rotation so3, scale x U(1, 1)" in out
+    epochs = [r for r in read_metrics(run / "metrics.jsonl") if r["kind"] == "epoch"]
+    assert epochs and all(r["samples"] == 3 for r in epochs)
