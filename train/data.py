@@ -13,8 +13,8 @@
 - `ManifestDataset`: map-style over `LoadRequest`s (epoch, sample, crop_tokens, draw). Each process
   (DataLoader worker) reads a sample through its own `curate.archive.SampleReader` (one positioned
   read; a shard's sha256 is checked the first time the process reads from it), decodes it, crops it
-  if asked and canonicalizes it with its manifest's config, in train mode with random rotations and scale jitter drawn from
-  (seed, epoch, sample, draw): the same whatever the number of workers or ranks.
+  if asked and canonicalizes it by its manifest's config, in train mode with random rotations and
+  scale jitter drawn from (seed, epoch, sample, draw): the same whatever the number of workers or ranks.
   A corrupt shard or sample is skipped with a `BadSampleWarning` and counted in the batch, or
   raised (on_bad_sample="fail"); a shard that failed once is not read again by that process.
 - `PlanBatchSampler` + `build_loader`: one rank's batches of an `EpochPlan` from a start step,

@@ -63,7 +63,8 @@ def test_rap_10_reference_groups_every_matrix_in_muon_with_rap_hyper_parameters(
     c = MODEL_CONFIGS["rap_10"]
     d, ff = c.dim, c.ff_hidden
     per_branch_bias = d + d + 2 * d + d  # timestep MLP (2), AdaLN head, output projection; QKV has none
-    adamw_count = 2 * d + d // 2 + c.depth * (2 * per_branch_bias + 2 * d + 2 * ff + d)  # emb_proj, final_mlp.0, .2 biases
+    # biases of emb_proj, final_mlp.0 and .2, then per layer: two branches, ff_norm affine, ff biases
+    adamw_count = 2 * d + d // 2 + c.depth * (2 * per_branch_bias + 2 * d + 2 * ff + d)
     counts = groups.counts()
     assert counts["adamw"][1] == adamw_count and counts["muon"][1] == 71_394_816 - adamw_count
     assert "reference" in groups.summary()
