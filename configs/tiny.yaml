@@ -13,6 +13,11 @@ data:
 model:
   name: tiny
 optim:
+  # Not the reference grouping: the embedded data's descriptors are raw FPFH histograms (norm ~230, where
+  # RAP's MiniSpinNet descriptors have norm 1), and Muon's fixed-size steps on the input projection then
+  # stall the run (val loss 1.07 after 120 steps, 0.53 with hidden-only; with unit-norm descriptors the
+  # reference grouping learns faster than hidden-only: 0.21 against 0.27).
+  groups: hidden-only
   matrix_lr: 0.02
   vector_lr: 0.002
   milestones_epochs: [30]

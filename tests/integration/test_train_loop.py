@@ -99,7 +99,7 @@ def test_run_records_config_metrics_checkpoints_and_plot(reference):
     assert [r["step"] for r in trains] == list(range(1, STEPS + 1))
     for r in trains:
         assert np.isfinite(r["loss"]) and r["tokens_per_s"] > 0 and r["samples_per_s"] > 0
-        assert 0 < r["fill"] <= 1 and r["imbalance"] >= 1 and r["lr_muon"] > 0 and r["lr_adamw"] > 0
+        assert 0 < r["fill"] <= 1 and r["imbalance"] >= 1 and r["lr_muon"] > 0 and r["lr_adamw_vector"] > 0
     assert trains[0]["lr_muon"] < trains[-1]["lr_muon"]  # warm-up
     val = next(r for r in records if r["kind"] == "val")
     assert val["step"] == STEPS and val["weights"] == "ema" and np.isfinite(val["loss"])
