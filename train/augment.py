@@ -15,6 +15,11 @@ column, a manifests/datasets.yaml name), then from the `canonical` section. The 
 object-centric data (`OBJECT_PRESETS`) trains with uniform SO(3) rotations, since objects have no
 gravity direction; LiDAR and gravity-aligned indoor data take the `canonical` section's defaults
 (yaw uniform, roll and pitch within +-10 degrees, scale U(0.9, 1.1)), as RAP's do.
+
+The rotations turn each view in its own frame (rap_model.canonical). A LiDAR's frame is close to
+gravity-aligned; a depth camera's view stays in the camera's frame (curate.sources.depth aligns the
+poses, not the points), so there "yaw" turns about the optical axis: set `rotation: so3` on such an
+entry to train with every orientation.
 """
 
 from __future__ import annotations
