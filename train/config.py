@@ -42,8 +42,8 @@ from .errors import TrainConfigError, check
 from .optim import OptimConfig
 from .validate import ValidationConfig
 
-# Fields of rap_model's ModelConfig that a config may not override: the data sets the descriptor.
-# (model.descriptor_dim: 0 replaces the data's descriptor by none.)
+# Fields of rap_model's ModelConfig that a config may not override: the data sets the descriptor
+# (model.descriptor_dim: 0 drops it: keypoints only).
 _DATA_DEFINED_MODEL_FIELDS = ("name", "descriptor_dim", "descriptor_name")
 
 
@@ -67,7 +67,8 @@ class ModelSettings:
         known = {f.name for f in dataclasses.fields(ModelConfig)} - set(_DATA_DEFINED_MODEL_FIELDS)
         for key in self.overrides:
             check(key not in _DATA_DEFINED_MODEL_FIELDS, f"overrides.{key}",
-                  "is set by the data (the manifests' descriptor), model.descriptor_dim or model.name, not by an override")
+                  "is set by the data (the manifests' descriptor), model.descriptor_dim or model.name, "
+                  "not by an override")
             check(key in known, f"overrides.{key}", f"not a model field; known: {', '.join(sorted(known))}")
         try:  # the overridden values, as build_model takes them (descriptor fields aside)
             build_model_config(self.name, **self.overrides)

@@ -55,10 +55,10 @@ from rap_model.flow import flow_matching_step
 from rap_model.model import build_model
 
 from . import optim as optim_lib
+from .augment import rules_summary, source_canonicals
 from .checkpoint import (Counters, Position, check_resumable, checkpoint_dir, checkpoint_path, new_state,
                          prune_checkpoints, rng_state, save_state, set_rng_state)
 from .config import TrainConfig, dump_config
-from .augment import rules_summary, source_canonicals
 from .data import DatasetMixture, ManifestDataset, PlanBatchSampler, SampleIndex, build_loader
 from .distributed import Distributed, StopSignals, requeue_slurm_job
 from .errors import TrainConfigError, TrainDataError
