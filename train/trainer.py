@@ -55,6 +55,7 @@ from rap_model.flow import flow_matching_step
 from rap_model.model import build_model
 
 from . import optim as optim_lib
+from .augment import rules_summary, source_canonicals
 from .checkpoint import (Counters, Position, check_resumable, checkpoint_dir, checkpoint_path, new_state,
                          prune_checkpoints, rng_state, save_state, set_rng_state)
 from .config import TrainConfig, dump_config
@@ -108,19 +109,24 @@ class Trainer:
         self.index = SampleIndex.from_manifests(manifests, split="train")
         if len(self.index) == 0:
             raise TrainDataError(f"no training samples (split 'train') in {', '.join(manifests)}")
-        self.mixture = DatasetMixture(self.index, [m.weight for m in config.data.manifests], seed=config.seed)
-        self.dataset = ManifestDataset(self.index, train=True, canonical=config.canonical, seed=config.seed,
+        sources = config.data.manifests
+        self.mixture = DatasetMixture(self.index, [m.weight for m in sources], seed=config.seed,
+                                      limits=[m.sample_limit for m in sources])
+        self.canonicals = source_canonicals(sources, self.index.manifests, self.index.datasets, config.canonical)
+        self.dataset = ManifestDataset(self.index, train=True, canonical=self.canonicals, seed=config.seed,
                                        on_bad_sample=loop.on_bad_sample, verify_checksums=config.data.verify_checksums)
         self.val_index = SampleIndex.from_manifests(manifests, split="val")
         self.val_dataset = ManifestDataset(self.val_index, train=False, canonical=config.canonical, seed=config.seed,
                                            on_bad_sample="fail", verify_checksums=config.data.verify_checksums)
         self.val_order = seeding.rng(config.seed, _VAL_ORDER_STREAM).permutation(len(self.val_index))
 
-        # Model: the descriptor comes from the data; the initial weights from the seed (DDP then
-        # broadcasts rank 0's anyway). Training draws nothing else from the global generators.
+        # Model: the descriptor comes from the data (none for a keypoints-only model, which ignores the
+        # data's); the initial weights from the seed (DDP then broadcasts rank 0's anyway). Training
+        # draws nothing else from the global generators.
         torch.manual_seed(config.seed)
-        self.model = build_model(config.model.name, descriptor_dim=self.index.descriptor_dim,
-                                 descriptor_name=self.index.descriptor_name, **config.model.overrides)
+        descriptor = ({"descriptor_dim": 0} if config.model.descriptor_dim == 0 else
+                      {"descriptor_dim": self.index.descriptor_dim, "descriptor_name": self.index.descriptor_name})
+        self.model = build_model(config.model.name, **descriptor, **config.model.overrides)
         self.init_info = self._init_weights(config.init_from) if config.init_from else None
         self.model.attention_backend = config.model.attention_backend
         self.model.cuda_bf16 = config.model.cuda_bf16
@@ -144,7 +150,7 @@ class Trainer:
         o = config.optim
         self.optimizers = optim_lib.build_optimizer(self.model, o)
         self.schedule = optim_lib.LRSchedule(self.optimizers, steps_per_epoch=self.plan(0).n_steps,
-                                             milestones_epochs=tuple(o.milestones_epochs),
+                                             milestones_epochs=o.milestones,
                                              warmup_steps=o.warmup_steps, gamma=o.lr_decay)
         self.ema = optim_lib.EMA(self.model, o.ema_decay) if o.ema_decay is not None else None
         self.time_sampler = config.flow.build_sampler()
@@ -160,6 +166,7 @@ class Trainer:
         self.local_tokens = 0
         self.log = RunLog(self.out_dir, enabled=dist.is_main, tensorboard=loop.tensorboard)
         self.say(self.mixture.summary())
+        self.say(rules_summary(self.index.manifests, self.canonicals))
         self.say(self.optimizers.groups.summary())
         if self.init_info is not None:
             self.say(f"initialised from {config.init_from} ({self.init_info['form']}, {self.init_info['weights']} "

@@ -266,7 +266,7 @@ def test_config_errors_are_one_line_naming_the_key(curated_synthetic, tmp_path, 
     assert capsys.readouterr().err.startswith("rap-train: error: config key model.attention_backend: attention backend "
                                               "'torch_varlen' cannot run here")
     assert train_main(["--config", str(TINY), *overrides(curated_synthetic, tmp_path / "m"), "model.overrides={depth: 0}"]) == 2
-    assert "config key model.overrides: ModelConfig 'tiny': depth must be a positive integer" in capsys.readouterr().err
+    assert "config key model.overrides: ModelConfig 'tiny': depth must be an integer >= 1" in capsys.readouterr().err
 
 
 def test_data_that_cannot_train_and_checkpoints_that_do_not_fit_exit_2(curated_synthetic, reference, tmp_path, capsys):
@@ -301,3 +301,13 @@ def test_a_bug_in_the_training_path_keeps_its_traceback(curated_synthetic, tmp_p
     assert result.returncode == 1, result.stderr
     assert "Traceback (most recent call last)" in result.stderr and "KeyError: 'boom'" in result.stderr
     assert "rap-train: error" not in result.stderr
+
+
+def test_a_manifests_rules_reach_the_run(curated_synthetic, tmp_path, capsys):
+    run = tmp_path / "rules"
+    entry = f"data.manifests=[{{path: {curated_synthetic}, sample_limit: 3, rotation: so3, scale_jitter: [1, 1]}}]"
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, run), entry, "loop.max_steps=2"]) == 0
+    out = capsys.readouterr().out
+    assert "-> 3 per epoch (limit 3)" in out and "rotation so3, scale x U(1, 1)" in out
+    epochs = [r for r in read_metrics(run / "metrics.jsonl") if r["kind"] == "epoch"]
+    assert epochs and all(r["samples"] == 3 for r in epochs)
