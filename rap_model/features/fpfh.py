@@ -1,4 +1,9 @@
-"""FPFH (33-d, open3d): the dependency-light default descriptor."""
+"""FPFH (33-d, open3d): the dependency-light default descriptor.
+
+Computed only at the keypoints (open3d's `indices=`), with normals estimated on the view's cloud:
+the values are those of open3d's FPFH over the whole cloud, read at the keypoints, at the cost of
+the keypoints' neighbourhoods instead of the whole cloud.
+"""
 
 from __future__ import annotations
 
@@ -23,6 +28,9 @@ class FPFHDescriptor:
             "max_nn": self.max_nn,
             "normal_radius_factor": self.normal_radius_factor,
             "normal_max_nn": self.normal_max_nn,
+            # Values at the keypoints of the cloud itself; earlier data appended the keypoints to the
+            # cloud (duplicated points in every neighbourhood), which is a different descriptor.
+            "evaluation": "cloud_indices",
         }
 
     def compute(self, points: np.ndarray, keypoints: np.ndarray, radius: float, seed: int = 0) -> np.ndarray:
@@ -32,18 +40,38 @@ class FPFHDescriptor:
         keypoints = np.ascontiguousarray(keypoints, dtype=np.float64)
         if len(keypoints) == 0:
             return np.zeros((0, self.dim), np.float32)
-        # open3d computes FPFH for every point of a cloud; evaluating it on the keypoints with the
-        # full cloud as the neighbourhood needs the keypoints in the same cloud. They are appended
-        # (FPS keypoints are points of the cloud, so this only duplicates them) and read back.
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack([points, keypoints])))
+        # Keypoints that are points of the cloud (FPS keypoints always are) are evaluated at their
+        # index; any other keypoint is added to the cloud, so that it has an index too.
+        indices, extra = _indices_in(points, keypoints)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack([points, extra]) if len(extra) else points))
         cloud.estimate_normals(
             o3d.geometry.KDTreeSearchParamHybrid(radius=radius * self.normal_radius_factor, max_nn=self.normal_max_nn)
         )
         # Normals from PCA have an arbitrary sign; orient them towards the view's origin (the sensor
         # for a scan) so the descriptor does not flip between views of the same surface.
         cloud.orient_normals_towards_camera_location(np.zeros(3))
+        # open3d 0.20 returns one row per distinct index in ascending index order, whatever the order
+        # asked: ask for the sorted distinct indices and map the rows back to the keypoints.
+        distinct, row_of_keypoint = np.unique(indices, return_inverse=True)
         fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-            cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=self.max_nn)
+            cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=self.max_nn), distinct.tolist()
         )
         features = np.asarray(fpfh.data, dtype=np.float32).T
-        return np.ascontiguousarray(features[len(points):])
+        if len(features) != len(distinct):
+            raise RuntimeError(f"fpfh: open3d returned {len(features)} rows for {len(distinct)} keypoints")
+        return np.ascontiguousarray(features[row_of_keypoint.reshape(-1)])
+
+
+def _indices_in(points: np.ndarray, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(index in the cloud of each keypoint, the keypoints that are not points of the cloud): the
+    unmatched ones get the indices len(points), len(points) + 1, ... in their order."""
+    from scipy.spatial import cKDTree
+
+    if len(points):
+        distance, nearest = cKDTree(points).query(keypoints, k=1)
+        found = distance == 0.0
+    else:
+        nearest, found = np.zeros(len(keypoints), np.int64), np.zeros(len(keypoints), bool)
+    indices = np.asarray(nearest, dtype=np.int64).copy()
+    indices[~found] = len(points) + np.arange(int((~found).sum()))
+    return indices, keypoints[~found]
