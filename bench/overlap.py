@@ -1,6 +1,7 @@
-"""Submap voxel-key unions (the submap search's dominant cost at KITTI's F_max = 600) against np.unique.
+"""Submap voxel-key unions (the submap search's dominant cost at KITTI's F_max = 600) against np.unique,
+and the overlap matrix (sparse indicator product) against pair-by-pair intersections.
 
-    python -m bench.overlap [--keys 30000] [--step 3000] [--keyframes 10 100 600] [--repeat 3]
+    python -m bench.overlap [--keys 30000] [--step 3000] [--keyframes 10 100 600] [--views 8 16 48] [--repeat 3]
 
 Each keyframe's keys are the sorted unique keys of a window that slides by --step keys per keyframe
 (consecutive keyframes share most voxels, as on a drive). Prints, per submap length, the time of
@@ -14,7 +15,7 @@ import time
 
 import numpy as np
 
-from curate.stages.overlap import union_keys
+from curate.stages.overlap import overlap_matrix, overlap_ratio, union_keys
 
 
 def keyframe_keys(count: int, keys: int, step: int, seed: int = 0) -> list[np.ndarray]:
@@ -37,6 +38,7 @@ def main() -> None:
     p.add_argument("--step", type=int, default=3000, help="new keys per keyframe")
     p.add_argument("--keyframes", type=int, nargs="+", default=[10, 100, 600])
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--views", type=int, nargs="+", default=[8, 16, 48], help="views of an overlap matrix")
     args = p.parse_args()
     print("| keyframes | input keys | union keys | union_keys [s] | np.unique [s] | ratio |")
     print("|---|---|---|---|---|---|")
@@ -47,6 +49,25 @@ def main() -> None:
         union = union_keys(parts)
         assert np.array_equal(union, np.unique(np.concatenate(parts)))
         print(f"| {count} | {sum(map(len, parts)):,} | {len(union):,} | {ours:.3f} | {baseline:.3f} | {baseline / ours:.1f}x |")
+
+    print("\n| views | keys per view | overlap_matrix [ms] | pairwise overlap_ratio [ms] | ratio |")
+    print("|---|---|---|---|---|")
+    for count in args.views:
+        parts = keyframe_keys(count, args.keys, args.step)
+        ours = best_of(args.repeat, lambda: overlap_matrix(parts))
+        baseline = best_of(args.repeat, lambda: pairwise_matrix(parts))
+        assert np.array_equal(overlap_matrix(parts), pairwise_matrix(parts))
+        print(f"| {count} | {args.keys:,} | {1e3 * ours:.1f} | {1e3 * baseline:.1f} | {baseline / ours:.1f}x |")
+
+
+def pairwise_matrix(parts: list[np.ndarray]) -> np.ndarray:
+    """The overlap matrix pair by pair (the former overlap_matrix)."""
+    n = len(parts)
+    matrix = np.eye(n)
+    for a in range(n):
+        for b in range(a + 1, n):
+            matrix[a, b] = matrix[b, a] = overlap_ratio(parts[a], parts[b])
+    return matrix
 
 
 if __name__ == "__main__":

@@ -71,14 +71,48 @@ def overlap_ratio(keys_a: np.ndarray, keys_b: np.ndarray) -> float:
     return shared / (len(small) + len(large) - shared)
 
 
+_SPARSE_FROM = 10  # views; measured crossover of the sparse product and pairwise intersections
+
+
 def overlap_matrix(keys_list: Sequence[np.ndarray]) -> np.ndarray:
-    """(N, N) float64 symmetric matrix of pairwise voxel IoU, 1 on the diagonal."""
+    """(N, N) float64 symmetric matrix of pairwise voxel IoU, 1 on the diagonal.
+
+    From N = _SPARSE_FROM views on, all pairs at once: the views' one-hot indicator rows over their
+    distinct voxels (a sparse (N, M) matrix) times its transpose count every pair's shared voxels;
+    the division is the one overlap_ratio makes, so the values are the same to the last bit. Below
+    that the pair-by-pair intersections cost no more (bench/overlap.py)."""
     n = len(keys_list)
     matrix = np.eye(n, dtype=np.float64)
-    for a in range(n):
-        for b in range(a + 1, n):
-            matrix[a, b] = matrix[b, a] = overlap_ratio(keys_list[a], keys_list[b])
+    if n < _SPARSE_FROM:
+        for a in range(n):
+            for b in range(a + 1, n):
+                matrix[a, b] = matrix[b, a] = overlap_ratio(keys_list[a], keys_list[b])
+        return matrix
+    shared = _shared_counts([_checked(keys) for keys in keys_list])
+    sizes = np.diag(shared).astype(np.int64)
+    union = sizes[:, None] + sizes[None, :] - shared
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(union > 0, shared / np.maximum(union, 1), 0.0)
+    off_diagonal = ~np.eye(n, dtype=bool)
+    matrix[off_diagonal] = iou[off_diagonal]
     return matrix
+
+
+def _shared_counts(keys_list: Sequence[np.ndarray]) -> np.ndarray:
+    """(N, N) int64: voxels shared by each pair of views (the diagonal: each view's own count)."""
+    from scipy.sparse import csr_matrix
+
+    sizes = np.array([len(keys) for keys in keys_list], dtype=np.int64)
+    if sizes.sum() == 0:
+        return np.zeros((len(keys_list), len(keys_list)), dtype=np.int64)
+    # Columns are the distinct voxels (their union, merged from the sorted runs); each view's keys
+    # are unique, so its row holds 0/1 entries.
+    voxels = union_keys(keys_list)
+    column = np.concatenate([np.searchsorted(voxels, keys) for keys in keys_list])
+    row_start = np.concatenate([[0], np.cumsum(sizes)])
+    indicator = csr_matrix((np.ones(len(column), dtype=np.int64), column, row_start),
+                           shape=(len(keys_list), len(voxels)))
+    return np.asarray((indicator @ indicator.T).toarray(), dtype=np.int64)
 
 
 def is_connected(matrix: np.ndarray, eps: float) -> bool:
