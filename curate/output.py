@@ -3,7 +3,8 @@ rap_model.atomic_io), so no other module builds a path into OUT or a temporary b
 
     OUT/curate.yaml   resolved configs per kind, their fingerprints, version (a different config is refused)
     OUT/shards/       WebDataset shards + sidecars (curate.archive.shards)
-    OUT/state/        per (dataset, sequence, kind) prefix: the search result and the done marker; indexes
+    OUT/state/        per (dataset, sequence, kind) prefix: the search result and the done marker; indexes;
+                      views/: submap views' keypoints and descriptors of running sequences (stages.view_cache)
     OUT/cache/        per-keyframe products of running sequences (curate.stages.keyframe_store)
     OUT/report/       summary and PNGs (curate.report)
     OUT/quarantine/   shards (and sidecars) that did not verify, moved aside, never deleted (their samples are rebuilt)
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import hashlib
 import json
 import os
 import re
@@ -141,3 +143,13 @@ class OutputFolder:
         parts = json.dumps([config.deskew.__dict__, config.features.voxel_size,
                             config.search.overlap_voxel(config.features.voxel_size)], sort_keys=True)
         return self.cache / f"{dataset}-{safe_name(sequence)}-{zlib.crc32(parts.encode()):08x}"
+
+    def view_cache(self, dataset: str, sequence: str, config: CurateConfig, descriptor_identity: dict) -> Path:
+        """The submap views' feature folder: named by everything that changes a view's keypoints and
+        descriptors besides its keyframes (recording, deskew, features, descriptor with its weights, seed)."""
+        parts = json.dumps({"recording": config.recording.__dict__, "deskew": config.deskew.__dict__,
+                            "features": config.features.to_dict(), "descriptor": config.descriptor.__dict__,
+                            "identity": descriptor_identity, "seed": config.seed, "kind": config.kind},
+                           sort_keys=True, default=str)
+        digest = hashlib.sha256(parts.encode()).hexdigest()[:16]
+        return self.state / "views" / f"{dataset}-{safe_name(sequence)}-{digest}"

@@ -27,6 +27,7 @@ from .stages.deskew import deskew_frame, wants_deskew
 from .stages.features import describe_view
 from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
 from .stages.overlap import voxel_keys
+from .stages.view_cache import ViewCache, view_address
 from .stages.views import accumulate_view
 from .timing import StageTimer
 
@@ -53,7 +54,8 @@ def peak_rss_mb() -> float:
 
 
 def view_seed(config: CurateConfig, dataset: str, sequence: str, *indices: int) -> int:
-    """The descriptor seed of a view (rap_model.seeding): scan views by keyframe, submap views by sample and view."""
+    """The descriptor seed of a view (rap_model.seeding): scan views by keyframe, submap views by their
+    first and last keyframe and length, so that a view drawn into several samples is one view (stages.view_cache)."""
     return int_seed(config.seed, dataset, sequence, KINDS.index(config.kind), *indices)
 
 
@@ -131,6 +133,7 @@ class SampleTask:
     meta_base: dict  # what every sample of the (sequence, kind) shares
     split: str
     frame_names: list | None = None  # per view, its frames' names in the source (file names), where it has them
+    view_cache: str | None = None  # submap views' feature folder (stages.view_cache); None: every view described
 
 
 @dataclass
@@ -155,15 +158,7 @@ def build_sample(task: SampleTask) -> SampleResult:
                 scan = store.scan_features(reference)
             view_points, view_keypoints, view_features, pose = record.points, scan.keypoints, scan.features, record.pose
         else:
-            with timer("views"):
-                records = [store.frame(f) for f in frames]
-                view_points = accumulate_view([r.points for r in records], [r.pose for r in records],
-                                              len(frames) // 2, config.features.voxel_size)
-                pose = records[len(frames) // 2].pose
-            with timer("descriptors"):
-                seed = view_seed(config, meta_base["dataset"], meta_base["sequence"], task.index, view_index)
-                view = describe_view(view_points, config, seed)
-            view_keypoints, view_features = view.keypoints, view.features
+            view_points, view_keypoints, view_features, pose = _submap_view(task, store, frames, timer)
         poses.append(pose)
         keypoints.append(view_keypoints)
         features.append(view_features)
@@ -190,3 +185,28 @@ def build_sample(task: SampleTask) -> SampleResult:
                          sum_sq_view_tokens=int((sizes.astype(np.int64) ** 2).sum()),
                          descriptor_id=meta_base["descriptor_id"])
     return SampleResult(task.key, members, row, timer.as_dict(), peak_rss_mb())
+
+
+def _submap_view(task: SampleTask, store: KeyframeStore, frames: list, timer: StageTimer):
+    """(points, keypoints, features, pose) of a submap view; its keypoints and descriptors from the view
+    cache where an earlier sample described it (points then None, unless the sample stores them)."""
+    config = task.config
+    cache = None if task.view_cache is None else ViewCache(task.view_cache)
+    address = view_address(frames, frames[len(frames) // 2])
+    with timer("views"):
+        cached = None if cache is None else cache.get(address)
+        if cached is not None and not config.output.store_dense:
+            return None, cached.keypoints, cached.features, store.frame(frames[len(frames) // 2]).pose
+        records = [store.frame(f) for f in frames]
+        view_points = accumulate_view([r.points for r in records], [r.pose for r in records],
+                                      len(frames) // 2, config.features.voxel_size)
+        pose = records[len(frames) // 2].pose
+    if cached is not None:
+        return view_points, cached.keypoints, cached.features, pose
+    with timer("descriptors"):
+        seed = view_seed(config, task.meta_base["dataset"], task.meta_base["sequence"], frames[0], frames[-1], len(frames))
+        view = describe_view(view_points, config, seed)
+    if cache is not None:
+        with timer("views"):
+            cache.put(address, ScanFeatures(view.keypoints, view.features))
+    return view_points, view.keypoints, view.features, pose
