@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import errno
-import os
 import re
 import sys
 from pathlib import Path
@@ -39,8 +38,8 @@ def _positive(text: str) -> int:
     return value
 
 
-def _workers(text: str) -> int:
-    return (os.cpu_count() or 1) if text == "auto" else _positive(text)
+def _workers(text: str) -> int | str:
+    return "auto" if text == "auto" else _positive(text)
 
 
 def curate_parser() -> argparse.ArgumentParser:
@@ -64,7 +63,8 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="output folder (shards, manifest, report)")
     p.add_argument("--sequences", nargs="+", default=None, help="sequences to curate (default: all)")
     p.add_argument("--kind", choices=[*KINDS, "both"], default="scan")
-    p.add_argument("--workers", type=_workers, default="auto", help="worker processes, >= 1 or auto (default: all cores)")
+    p.add_argument("--workers", type=_workers, default="auto", help="worker processes, >= 1 or auto (default: one, growing to all cores once the job is "
+                        "long enough to repay starting them)")
     p.add_argument("--threads-per-worker", type=_positive, default=1)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--config", type=Path, default=None, help="YAML file of config overrides")
@@ -81,7 +81,10 @@ def curate_parser() -> argparse.ArgumentParser:
     p.add_argument("--descriptor-weights", default=None, help="weights file of a learned descriptor")
     p.add_argument("--on-error", choices=["fail", "skip"], default="fail",
                    help="bad frames: stop with an error (default) or skip them and count them in the summary")
-    p.add_argument("--keep-cache", action="store_true", help="keep the per-keyframe cache after a sequence is done")
+    p.add_argument("--keep-cache", action="store_true",
+                   help="keep the per-keyframe cache and the submap view cache after a sequence is done")
+    p.add_argument("--no-view-cache", action="store_true",
+                   help="describe every submap view of every sample (the samples are the same; only slower)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -191,14 +194,17 @@ def run_curate(argv: list[str]) -> int:
     specs = [SourceSpec(args.name or args.dataset, source_type, str(args.root), s, args.poses, args.times,
                         point_time=point_time) for s in sequences]
     options = RunOptions(out=args.out, workers=args.workers, threads_per_worker=args.threads_per_worker,
-                         on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress)
+                         on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress,
+                         view_cache=not args.no_view_cache)
     pipeline = CurationPipeline(configs, options)
-    stats = pipeline.run(specs)
+    stats = pipeline.run(specs, figures=False)
     print(format_summary(report_stats(stats)))
     if pipeline.repairs:
         print(f"\nfound damaged and repaired ({len(pipeline.repairs)}):")
-        print("\n".join(f"  {line}" for line in pipeline.repairs))
-    print(f"wrote {args.out}/manifest.parquet, shards in {args.out}/shards, report in {args.out}/report")
+        print("\n".join(f"  {line}" for line in pipeline.repairs), flush=True)
+    print(f"wrote {args.out}/manifest.parquet and shards in {args.out}/shards; drawing the report's figures", flush=True)
+    pipeline.write_figures()  # after the summary: the figures are the slow part of the report
+    print(f"report in {args.out}/report")
     return 0
 
 

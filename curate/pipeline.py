@@ -49,6 +49,7 @@ from .stages.features import descriptor_for
 from .stages.keyframe_store import KeyframeStore
 from .stages.keyframes import select_keyframes
 from .stages.overlap import union_keys
+from .stages.view_cache import ViewCache
 from .stages.search import SampleSpec, SearchResult, ViewGeometry, search_samples
 from .tasks import KeyframeTask, SampleTask, build_sample, prepare_keyframe
 from .stats import SequenceStats, add_seconds, report_stats
@@ -58,10 +59,11 @@ from .timing import StageTimer
 @dataclass
 class RunOptions:
     out: Path
-    workers: int = 1
+    workers: int | str = 1  # or "auto" (curate.pool)
     threads_per_worker: int = 1
     on_error: str = "fail"  # fail | skip
     keep_cache: bool = False
+    view_cache: bool = True  # describe each submap view once per sequence (stages.view_cache)
     progress: bool = True
 
 
@@ -117,8 +119,9 @@ class CurationPipeline:
             self.warn(f"{path}: {reason}; moved to {target}, its samples are curated again")
         return records
 
-    def run(self, specs: list[SourceSpec]) -> list[SequenceStats]:
-        """Curate every sequence, then write the manifest and the report over the whole output folder."""
+    def run(self, specs: list[SourceSpec], figures: bool = True) -> list[SequenceStats]:
+        """Curate every sequence, then write the manifest and the report over the whole output folder
+        (without its PNGs when `figures` is False: the caller draws them with write_figures())."""
         for config in self.configs.values():  # a bad descriptor (weights file) fails here, before any work
             descriptor_for(config.descriptor)
         self.out.lock()  # one writer per output folder, for the whole run
@@ -136,7 +139,7 @@ class CurationPipeline:
             except BaseException:
                 self.pool.terminate()
                 raise
-            self.write_manifest_and_report(stats)
+            self.write_manifest_and_report(stats, figures)
         finally:
             self.out.release()
         return stats
@@ -173,14 +176,20 @@ class CurationPipeline:
                 results.append(stats)
             if not self.options.keep_cache:
                 products.store.remove()
+                for kind in kinds:
+                    self.view_cache(spec, self.configs[kind]).remove()
         return results
+
+    def view_cache(self, spec: SourceSpec, config: CurateConfig) -> ViewCache:
+        identity = descriptor_for(config.descriptor).identity()
+        return ViewCache(self.out.view_cache(spec.dataset, spec.sequence, config, identity))
 
     def _prepare(self, spec: SourceSpec, config: CurateConfig, timer: StageTimer) -> SourceSpec:
         """The source type's once-per-sequence step (a robot recording's index), if it has one."""
         prepare = source_type(spec.source_type).prepare
         if prepare is None:
             return spec
-        threads = self.options.workers * self.options.threads_per_worker
+        threads = self.pool.workers * self.options.threads_per_worker
         with timer("recording index"):
             return prepare(spec, PrepareContext(self.out.state, config, threads, self.options.progress))
 
@@ -234,6 +243,9 @@ class CurationPipeline:
         records = self.scan(prefix, config, allow_gaps=True)
         done_keys = {key for record in records for key in record.keys}
         meta_base = self.sample_meta(spec, source, config)
+        view_cache = None
+        if config.kind != "scan" and self.options.view_cache:  # scan views are described once in the keyframe store
+            view_cache = str(self.view_cache(spec, config).directory)
         held_out = bool(getattr(source, "held_out", False))
         frame_name = getattr(source, "frame_name", None)  # the source's own name of a frame (its file), if it has one
         tasks = []
@@ -243,7 +255,8 @@ class CurationPipeline:
                 intervals = [[int(f) for f in keyframes.indices[s:s + n]] for s, n in sample.intervals]
                 names = None if frame_name is None else [[frame_name(f) for f in view] for view in intervals]
                 tasks.append(SampleTask(key, index, intervals, sample.overlap, config, str(keyframes.store.directory),
-                                        meta_base, split_of(key, spec.sequence, config, held_out), names))
+                                        meta_base, split_of(key, spec.sequence, config, held_out), names,
+                                        view_cache))
         # Samples are written in search order and shards close at fixed bounds, so the samples missing
         # before a complete shard (one moved aside) rebuild exactly the shards of that gap: one writer per gap.
         first_of_shard = [(_sample_index(r.keys[0]), r.index) for r in records]
@@ -337,10 +350,10 @@ class CurationPipeline:
 
     # -- the whole folder --------------------------------------------------------------------------
 
-    def write_manifest_and_report(self, stats: list[SequenceStats]) -> None:
-        """Manifest over every complete shard in the folder (earlier runs' too) and the report."""
-        from .archive import SampleReader
-        from .report import write_report
+    def write_manifest_and_report(self, stats: list[SequenceStats], figures: bool = True) -> None:
+        """Manifest over every complete shard in the folder (earlier runs' too) and the report's summary;
+        its figures too unless `figures` is False (then write_figures() draws them later)."""
+        from .report import figure_names, write_summary
 
         names = (_SHARD_FILE.match(p.name) for p in self.out.shards.glob("*.tar*"))
         prefixes = sorted({m.group(1) for m in names if m is not None})
@@ -353,8 +366,18 @@ class CurationPipeline:
             "fingerprint": {k: c.fingerprint() for k, c in self.configs.items()},
         }
         write_manifest(self.out.root, records, run_info)
+        samples = read_manifest(self.out.root)[0]
+        write_summary(self.out.report, samples, report_stats(stats), figure_names(samples))
+        if figures:
+            self.write_figures()
+
+    def write_figures(self) -> None:
+        """The report's PNGs (curate.report.write_figures) over the folder's manifest."""
+        from .archive import SampleReader
+        from .report import write_figures
+
         with SampleReader(self.out.root) as reader:
-            write_report(self.out.report, read_manifest(self.out.root)[0], report_stats(stats), reader)
+            write_figures(self.out.report, read_manifest(self.out.root)[0], reader)
 
 
 _SHARD_FILE = re.compile(r"^(.+)-\d{6,}\.tar(\.json)?$")

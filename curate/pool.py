@@ -1,19 +1,36 @@
 """The process pool every per-keyframe and per-sample task runs in: results in task order, so output is
-independent of the number of workers; in-process with one worker (nothing to start, easy to debug)."""
+independent of the number of workers; in-process with one worker (nothing to start, easy to debug).
+
+With workers "auto" the tasks start in this process, and a pool of all cores takes over only once the
+work still to do, at the pace measured so far, would outlast the pool's start-up (a forkserver and each
+worker's imports of open3d and the sources): a job that a pool cannot speed up never pays for one."""
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import time
 from typing import Callable, Iterable, Iterator
 
 from tqdm import tqdm
 
 from .tasks import init_worker
 
+# Seconds a pool costs before its first result: forkserver start, then each worker importing open3d,
+# scipy and the sources, two workers sharing the 2-core development machine (bench/curate.py measures
+# the whole-run effect: `--workers 2` against `--workers 1` on the KITTI test frames).
+POOL_START_SECONDS = 3.0
+
+
+def auto_workers() -> int:
+    """The pool size "auto" grows to: every core this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
 
 class TaskPool:
-    def __init__(self, workers: int, threads_per_worker: int, progress: bool):
-        self.workers = workers
+    def __init__(self, workers: int | str, threads_per_worker: int, progress: bool):
+        self.auto = workers == "auto"
+        self.workers = auto_workers() if self.auto else int(workers)
         self.threads_per_worker = threads_per_worker
         self.progress = progress
         self._pool = None
@@ -29,12 +46,32 @@ class TaskPool:
         finally:
             bar.close()
 
+    def _in_process(self, fn: Callable, tasks: Iterable) -> Iterator:
+        if not self._in_process_ready:
+            init_worker(self.threads_per_worker)
+            self._in_process_ready = True
+        return map(fn, tasks)
+
     def _results(self, fn: Callable, tasks: list) -> Iterable:
         if self.workers <= 1:
-            if not self._in_process_ready:
-                init_worker(self.threads_per_worker)
-                self._in_process_ready = True
-            return map(fn, tasks)
+            return self._in_process(fn, tasks)
+        if self.auto and self._pool is None:
+            return self._measured(fn, tasks)
+        return self._pooled(fn, tasks)
+
+    def _measured(self, fn: Callable, tasks: list) -> Iterator:
+        """Tasks in this process until the rest, at the pace so far, is worth a pool; then the pool."""
+        results = self._in_process(fn, tasks)  # this process's one-off initialisation is not the tasks' pace
+        start = time.perf_counter()
+        for done, result in enumerate(results, start=1):
+            yield result
+            left = len(tasks) - done
+            per_task = (time.perf_counter() - start) / done
+            if left and per_task * left * (1 - 1 / self.workers) > POOL_START_SECONDS:
+                yield from self._pooled(fn, tasks[done:])
+                return
+
+    def _pooled(self, fn: Callable, tasks: list) -> Iterable:
         if self._pool is None:
             # forkserver: workers start clean (no inherited open3d threads), cheaper than spawn.
             # The forkserver and the workers die with this process (curate.parent_death).

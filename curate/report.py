@@ -306,11 +306,22 @@ def write_report(
 ) -> list[Path]:
     """summary.txt, summary.json, views.png, tokens.png, overlap.png and preview_<key>.png into out_dir;
     returns the files written."""
+    figures = write_figures(out_dir, samples, reader, n_previews)
+    return figures + write_summary(out_dir, samples, stats, figure_names(samples, n_previews))
+
+
+def figure_names(samples: pd.DataFrame, n_previews: int = 4) -> list[str]:
+    """The PNGs write_figures makes, known before they are drawn (summary.json lists them)."""
+    return ["views.png", "tokens.png", "overlap.png"] + [f"preview_{key}.png" for key in _preview_keys(samples, n_previews)]
+
+
+def write_figures(out_dir: str | Path, samples: pd.DataFrame, reader: SampleReader, n_previews: int = 4) -> list[Path]:
+    """views.png, tokens.png, overlap.png and preview_<key>.png into out_dir (the slow part of the
+    report: curate draws them after it has printed the summary); returns the files written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     eps_overlap = _eps_overlap(reader.run_info)
     written = []
-
     for name, draw in (
         ("views.png", lambda p: _views_figure(samples, p)),
         ("tokens.png", lambda p: _tokens_figure(samples, p)),
@@ -323,14 +334,20 @@ def write_report(
         sample = reader.open(key)
         preview_figure(sample, eps_overlap.get(sample.meta.get("kind"), min(eps_overlap.values())), path)
         written.append(path)
+    return written
 
+
+def write_summary(out_dir: str | Path, samples: pd.DataFrame, stats: dict, figures: list[str]) -> list[Path]:
+    """summary.txt and summary.json (listing the report's `figures`) into out_dir; returns them."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     text = format_summary(stats)
     summary = {
         **{k: v for k, v in stats.items() if k != "sequences"},
         **summarize(stats),
         "archive": archive_summary(samples),
-        "figures": [p.name for p in written],
+        "figures": list(figures),
     }
     write_atomic(out_dir / "summary.txt", text + "\n")
     write_atomic(out_dir / "summary.json", json.dumps(summary, indent=2, sort_keys=True) + "\n")
-    return written + [out_dir / "summary.txt", out_dir / "summary.json"]
+    return [out_dir / "summary.txt", out_dir / "summary.json"]
