@@ -1,112 +1,139 @@
-"""Curation throughput on the synthetic recording: time per stage, frames/s and samples/s, 1 vs 2 workers.
+"""Curation cost as a user pays it: the whole process wall, the sum of the stages, and the time in no
+stage (imports, pool start-up, report), per sample kind; and how each stage scales with the frames.
 
-    python -m bench.curate [--frames 200] [--kind scan] [--workers 1 2] [--out /tmp/rap-bench-curate]
+    python -m bench.curate [--kitti] [--frames 16 32 64] [--kind scan submap] [--workers 1]
+                           [--code /work/main .] [--descriptor minispinnet] [--set submap.search.f_max=8]
 
-Prints, from one run each:
-- seconds per stage (summed over workers: read, keyframes, deskew, views, overlap search,
-  descriptors, encode, writing), wall time, frames/s and samples/s;
-- the share that everything but descriptor computation adds on top of it (target <= 30 %);
-- the speed-up of N workers over 1 (target >= 1.7x for 2 workers, one thread each);
-- keyframe records computed against views used by samples (per-keyframe work is done once);
-- peak RSS of the main process and of the largest worker, for two recording lengths (memory is bounded
-  by the frames a sample needs, not the length of the sequence).
+Each run is a fresh `curate` process on the KITTI preset's parameters (the synthetic recording carries
+them; `--kitti` adds the real KITTI 00 frames of the test data), with `--code` naming the source trees
+to run (the first is the baseline: each row then gives the ratio baseline / tree, all from this one
+invocation, so that a shared machine's load affects both alike). Prints:
+- per tree, kind and recording: process wall, stage sum (stage seconds summed over workers, as the
+  done marker records them), wall - stage sum ("no stage"), descriptor seconds, and everything but
+  descriptor computation as a share of the wall (target <= 30 % on a >= 1,000-frame recording);
+- per tree and kind, the exponent of each stage's seconds (and the wall's) against the number of frames,
+  a least-squares slope in log-log (target <= 1.1 for submaps at fixed F).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-STAGES = ["read", "keyframes", "deskew", "views", "overlap search", "descriptors", "encode", "writing"]
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+RUNNER = ("import sys\n"
+          "from curate.cli import main\n"
+          "rc = main(sys.argv[1:])\n"
+          "sys.exit(rc)\n")
 
 
-def run_curate(root: Path, out: Path, kind: str, workers: int, extra: list[str]) -> dict:
+def shared_dir() -> Path:
+    return Path(os.environ.get("RAP_SHARED", REPO.parent / "shared"))
+
+
+def run_curate(code: Path, dataset: str, root: Path, out: Path, kind: str, workers: str, extra: list[str]) -> dict:
+    """One `curate` process of the tree `code` (its own packages first on the path); its wall and done markers."""
     shutil.rmtree(out, ignore_errors=True)
-    args = ["--dataset", "synthetic", "--root", str(root), "--out", str(out), "--kind", kind,
-            "--workers", str(workers), "--sequences", "00", "--no-progress", "--keep-cache", *extra]
-    # A fresh process per run, so that peak RSS and worker start-up are measured as a user sees them.
-    code = ("import json, resource, sys\n"
-            "from curate.cli import main\n"
-            "rc = main(sys.argv[1:])\n"
-            "usage = {'self': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,"
-            " 'children': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}\n"
-            "print('BENCH', json.dumps(usage))\n"
-            "sys.exit(rc)\n")
+    args = ["--dataset", dataset, "--root", str(root), "--out", str(out), "--kind", kind, "--workers", workers,
+            "--no-progress", *extra]
+    env = dict(os.environ, PYTHONPATH=str(code), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-c", RUNNER, *args], capture_output=True, text=True, cwd=code, env=env)
     wall = time.perf_counter() - t0
-    if proc.returncode != 0 or "BENCH" not in proc.stdout:
-        raise SystemExit(f"curate failed:\n{proc.stdout}\n{proc.stderr}")
-    rss = json.loads(proc.stdout.split("BENCH", 1)[1])
-    done = json.loads((out / "state" / f"synthetic-00-{kind}.done.json").read_text())
-    records = len(list((out / "cache").glob("*/frame-*.npz")))
-    views = 0
-    from curate.archive import SampleReader
+    if proc.returncode != 0:
+        raise SystemExit(f"curate ({code}) failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    done = [json.loads(p.read_text()) for p in sorted((out / "state").glob(f"*-{kind}.done.json"))]
+    seconds: dict[str, float] = {}
+    for marker in done:
+        for stage, value in marker["seconds"].items():
+            seconds[stage] = seconds.get(stage, 0.0) + value
+    return {"wall": wall, "seconds": seconds, "samples": sum(d["accepted"] for d in done),
+            "frames": sum(d["frames"] for d in done)}
 
-    with SampleReader(out) as reader:
-        for key in reader.keys:
-            views += reader.open(key).n_views
-    rss_mb = {"self": rss["self"] / 1024, "children": done["peak_worker_rss_mb"]}
-    return {"wall": wall, "done": done, "rss_mb": rss_mb, "records": records,
-            "views": views}
+
+def exponent(frames: list[int], values: list[float]) -> float:
+    """Slope of log(value) against log(frames), least squares (nan where a value is not positive)."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(frames) < 2 or (values <= 0).any():
+        return float("nan")
+    return float(np.polyfit(np.log(frames), np.log(values), 1)[0])
+
+
+def synthetic_root(out: Path, frames: int) -> Path:
+    from curate.synth.layouts import write_synthetic
+
+    root = out / f"recording-{frames}"
+    if not (root / "synthetic.json").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        t0 = time.perf_counter()
+        write_synthetic(root, frames=frames, seed=0, sequences=("00",))
+        print(f"synthetic recording: {frames} frames in {time.perf_counter() - t0:.1f} s", flush=True)
+    return root
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=200)
-    p.add_argument("--kind", default="scan", choices=["scan", "submap"])
-    p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--frames", type=int, nargs="+", default=[16, 32, 64], help="synthetic recording lengths")
+    p.add_argument("--kitti", action="store_true", help="also the real KITTI 00 frames of the test data")
+    p.add_argument("--kind", nargs="+", default=["scan", "submap"], choices=["scan", "submap"])
+    p.add_argument("--workers", default="1", help="curate --workers (1: the stage sum is comparable to the wall)")
+    p.add_argument("--code", type=Path, nargs="+", default=[REPO], help="source trees; the first is the baseline")
+    p.add_argument("--descriptor", default="fpfh", choices=["fpfh", "minispinnet"])
     p.add_argument("--out", type=Path, default=Path("/tmp/rap-bench-curate"))
     p.add_argument("--set", dest="assignments", action="append", default=[])
     args = p.parse_args()
-    from curate.synth.layouts import write_synthetic
 
     extra = [a for s in args.assignments for a in ("--set", s)]
-    lengths = sorted({args.frames // 2, args.frames})
-    roots = {}
-    for frames in lengths:
-        root = args.out / f"recording-{frames}"
-        if not (root / "synthetic.json").exists():
-            shutil.rmtree(root, ignore_errors=True)
-            t0 = time.perf_counter()
-            write_synthetic(root, frames=frames, seed=0, sequences=("00",))
-            print(f"synthetic recording: {frames} frames in {time.perf_counter() - t0:.1f} s")
-        roots[frames] = root
+    if args.descriptor == "minispinnet":
+        extra += ["--descriptor", "minispinnet", "--descriptor-weights", str(shared_dir() / "weights" / "buffer_kitti_desc.pth")]
+    recordings = [("synthetic", synthetic_root(args.out, n), f"synthetic {n}", n) for n in args.frames]
+    if args.kitti:
+        kitti = Path(os.environ.get("RAP_TEST_DATA", shared_dir() / "data")) / "kitti" / "dataset"
+        recordings.insert(0, ("kitti", kitti, "KITTI 00", None))
 
-    results = {w: run_curate(roots[args.frames], args.out / f"curated-{w}", args.kind, w, extra) for w in args.workers}
-    base = results[args.workers[0]]
-    print(f"\n{args.kind} samples from {args.frames} frames (~120k points each), "
-          f"{base['done']['keyframes']} keyframes, {base['done']['accepted']} samples")
-    header = "| stage | " + " | ".join(f"{w} worker{'s' if w > 1 else ''} [s]" for w in args.workers) + " |"
-    print(header)
-    print("|" + "---|" * (len(args.workers) + 1))
-    for stage in STAGES:
-        print(f"| {stage} | " + " | ".join(f"{results[w]['done']['seconds'].get(stage, 0.0):.2f}" for w in args.workers) + " |")
-    print("| wall (process) | " + " | ".join(f"{results[w]['wall']:.1f}" for w in args.workers) + " |")
-    print("| frames/s | " + " | ".join(f"{args.frames / results[w]['wall']:.2f}" for w in args.workers) + " |")
-    print("| samples/s | " + " | ".join(f"{results[w]['done']['accepted'] / results[w]['wall']:.2f}" for w in args.workers) + " |")
-    print("| peak RSS main / worker [MB] | " + " | ".join(
-        f"{results[w]['rss_mb']['self']:.0f} / {results[w]['rss_mb']['children']:.0f}" for w in args.workers) + " |")
+    results: dict = {}
+    for kind in args.kind:
+        for dataset, root, label, _ in recordings:
+            for i, code in enumerate(args.code):  # trees alternate per recording: load drifts hit all alike
+                out = args.out / f"curated-{i}-{kind}-{label.replace(' ', '-')}"
+                results[(i, kind, label)] = run_curate(code.resolve(), dataset, root, out, kind, args.workers, extra)
 
-    seconds = base["done"]["seconds"]
-    descriptors = seconds.get("descriptors", 0.0)
-    other = sum(v for k, v in seconds.items() if k != "descriptors")
-    print(f"\neverything but descriptors adds {100 * other / descriptors:.1f} % on top of descriptor time (target <= 30 %)")
-    for w in args.workers[1:]:
-        print(f"speed-up {w} workers / {args.workers[0]}: {base['wall'] / results[w]['wall']:.2f}x (target >= 1.7x for 2)")
-    print(f"keyframe records computed: {base['records']} for {base['done']['keyframes']} keyframes; "
-          f"views used by samples: {base['views']} (per-keyframe work once, not per sample)")
+    print(f"\ndescriptor {args.descriptor}, --workers {args.workers}, trees: "
+          + ", ".join(f"[{i}] {c}" for i, c in enumerate(args.code)))
+    print("| tree | kind | recording | frames | samples | wall [s] | stage sum [s] | no stage [s] | descriptors [s] "
+          "| not descriptors / wall | wall ratio [0]/tree |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for kind in args.kind:
+        for _, _, label, _ in recordings:
+            base = results[(0, kind, label)]
+            for i in range(len(args.code)):
+                r = results[(i, kind, label)]
+                stage_sum = sum(r["seconds"].values())
+                descriptors = r["seconds"].get("descriptors", 0.0)
+                print(f"| [{i}] | {kind} | {label} | {r['frames']} | {r['samples']} | {r['wall']:.2f} | {stage_sum:.2f} "
+                      f"| {r['wall'] - stage_sum:.2f} | {descriptors:.2f} | {100 * (r['wall'] - descriptors) / r['wall']:.0f} % "
+                      f"| {base['wall'] / r['wall']:.2f}x |")
 
+    lengths = [n for _, _, _, n in recordings if n is not None]
     if len(lengths) > 1:
-        short = run_curate(roots[lengths[0]], args.out / "curated-short", args.kind, args.workers[0], extra)
-        print(f"peak RSS main / worker: {lengths[0]} frames {short['rss_mb']['self']:.0f} / "
-              f"{short['rss_mb']['children']:.0f} MB, {args.frames} frames {base['rss_mb']['self']:.0f} / "
-              f"{base['rss_mb']['children']:.0f} MB (ratio {base['rss_mb']['self'] / short['rss_mb']['self']:.2f})")
+        print(f"\nexponent of seconds against frames ({', '.join(map(str, lengths))} frames)")
+        for kind in args.kind:
+            for i in range(len(args.code)):
+                runs = [results[(i, kind, label)] for _, _, label, n in recordings if n is not None]
+                stages = sorted({s for r in runs for s in r["seconds"]})
+                row = {"wall": exponent(lengths, [r["wall"] for r in runs]),
+                       "stage sum": exponent(lengths, [sum(r["seconds"].values()) for r in runs])}
+                row |= {s: exponent(lengths, [r["seconds"].get(s, 0.0) for r in runs]) for s in stages}
+                print(f"[{i}] {kind}: " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
 
 
 if __name__ == "__main__":
