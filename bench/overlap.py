@@ -1,5 +1,7 @@
 """Submap voxel-key unions (the submap search's dominant cost at KITTI's F_max = 600) against np.unique,
-and the overlap matrix (sparse indicator product) against pair-by-pair intersections.
+the overlap matrix (sparse indicator product) against pair-by-pair intersections, and a submap view's
+keys per proposal from IntervalKeys' cached blocks against uniting its F keyframes (--sequence keyframes,
+--proposals random views of each F, after one pass that fills the block cache).
 
     python -m bench.overlap [--keys 30000] [--step 3000] [--keyframes 10 100 600] [--views 8 16 48] [--repeat 3]
 
@@ -15,6 +17,7 @@ import time
 
 import numpy as np
 
+from curate.stages.interval_keys import IntervalKeys
 from curate.stages.overlap import overlap_matrix, overlap_ratio, union_keys
 
 
@@ -39,6 +42,8 @@ def main() -> None:
     p.add_argument("--keyframes", type=int, nargs="+", default=[10, 100, 600])
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--views", type=int, nargs="+", default=[8, 16, 48], help="views of an overlap matrix")
+    p.add_argument("--sequence", type=int, default=1200, help="keyframes of the sequence for the per-proposal table")
+    p.add_argument("--proposals", type=int, default=20)
     args = p.parse_args()
     print("| keyframes | input keys | union keys | union_keys [s] | np.unique [s] | ratio |")
     print("|---|---|---|---|---|---|")
@@ -58,6 +63,19 @@ def main() -> None:
         baseline = best_of(args.repeat, lambda: pairwise_matrix(parts))
         assert np.array_equal(overlap_matrix(parts), pairwise_matrix(parts))
         print(f"| {count} | {args.keys:,} | {1e3 * ours:.1f} | {1e3 * baseline:.1f} | {baseline / ours:.1f}x |")
+
+    print(f"\n| F | view keys per proposal, IntervalKeys [ms] | uniting F keyframes [ms] | ratio |")
+    print("|---|---|---|---|")
+    sequence = keyframe_keys(args.sequence, args.keys, args.step)
+    intervals = IntervalKeys(len(sequence), lambda i: sequence[i])
+    rng = np.random.default_rng(1)
+    for count in args.keyframes:
+        starts = rng.integers(0, len(sequence) - count + 1, size=args.proposals)
+        for start in starts:  # the blocks a run of proposals has built by then
+            intervals.union(int(start), count)
+        ours = best_of(args.repeat, lambda: [intervals.union(int(s), count) for s in starts]) / len(starts)
+        baseline = best_of(args.repeat, lambda: [union_keys(sequence[s:s + count]) for s in starts]) / len(starts)
+        print(f"| {count} | {1e3 * ours:.2f} | {1e3 * baseline:.2f} | {baseline / ours:.1f}x |")
 
 
 def pairwise_matrix(parts: list[np.ndarray]) -> np.ndarray:

@@ -48,7 +48,7 @@ from .sources import PrepareContext, SourceSpec, source_type
 from .stages.features import descriptor_for
 from .stages.keyframe_store import KeyframeStore
 from .stages.keyframes import select_keyframes
-from .stages.overlap import union_keys
+from .stages.interval_keys import IntervalKeys
 from .stages.view_cache import ViewCache
 from .stages.search import SampleSpec, SearchResult, ViewGeometry, search_samples
 from .tasks import KeyframeTask, SampleTask, build_sample, prepare_keyframe
@@ -328,11 +328,17 @@ class CurationPipeline:
                 attempts=saved["attempts"], rejections=saved["rejections"], targets=saved["targets"],
             )
 
+        # Per keyframe once: its centre and point count; a view's keys come from IntervalKeys, so that
+        # a proposal's cost does not grow with the keyframes of its views.
+        parts = [store.overlap_keys(int(f)) for f in indices]
+        centres = np.stack([p[1] for p in parts]) if parts else np.zeros((0, 3))
+        counts = np.array([p[2] for p in parts], np.float64)
+        interval_keys = IntervalKeys(len(indices), lambda position: store.overlap_keys(int(indices[position]))[0])
+
         def geometry(start: int, length: int) -> ViewGeometry:
-            parts = [store.overlap_keys(int(f)) for f in indices[start:start + length]]
-            counts = np.array([p[2] for p in parts], np.float64)
-            centre = (np.stack([p[1] for p in parts]) * counts[:, None]).sum(0) / counts.sum()
-            return ViewGeometry(union_keys([p[0] for p in parts]), centre)
+            weights = counts[start:start + length]
+            centre = (centres[start:start + length] * weights[:, None]).sum(0) / weights.sum()
+            return ViewGeometry(interval_keys.union(start, length), centre)
 
         positions = poses[indices][:, :3, 3] if len(indices) else np.zeros((0, 3))
         result = search_samples(len(indices), geometry, config.search,
