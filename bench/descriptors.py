@@ -3,6 +3,8 @@
     python bench/descriptors.py                  # MiniSpinNet on CPU (and CUDA when present) vs FPFH
     python bench/descriptors.py --threads 1      # single-threaded torch
     python bench/descriptors.py --keypoints 500 --repeats 1
+    python bench/descriptors.py --fpfh-baseline /work/main   # FPFH of another source tree, same run
+    python bench/descriptors.py --chunk-sizes 32 64 128 256  # MiniSpinNet keypoints per batch
 
 The scan (KITTI 00 frame 0, ~124k points) is downsampled as curation does (voxel v_d = 0.25 m,
 statistical outlier removal) and described at --keypoints farthest-point keypoints on a patch
@@ -25,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+# A worker may measure another source tree's descriptors (--fpfh-baseline): its packages come first.
+sys.path.insert(0, os.environ.get("RAP_BENCH_CODE", str(REPO)))
 
 from rap_model.features import KeypointConfig, build_descriptor  # noqa: E402
 from rap_model.features.keypoints import farthest_point_sampling, remove_outliers, voxel_downsample  # noqa: E402
@@ -57,13 +60,14 @@ def load_view(keypoints: int) -> tuple[np.ndarray, np.ndarray, int, float]:
     return down, down[farthest_point_sampling(down, keypoints)], len(raw), cfg.patch_radius
 
 
-def make_descriptor(name: str, device: str):
+def make_descriptor(name: str, device: str, chunk_size: int | None = None):
     if name == "fpfh":
         return build_descriptor("fpfh")
     weights = shared_dir() / "weights" / "buffer_kitti_desc.pth"
     if not weights.is_file():
         raise SystemExit(f"MiniSpinNet weights not found at {weights} (set RAP_SHARED)")
-    return build_descriptor("minispinnet", weights=weights, device=device)
+    options = {} if chunk_size is None else {"chunk_size": chunk_size}
+    return build_descriptor("minispinnet", weights=weights, device=device, **options)
 
 
 def rss_mb() -> float:
@@ -80,7 +84,7 @@ def worker(args) -> dict:
 
     torch.set_num_threads(args.threads)
     down, keypoints, raw_points, radius = load_view(args.keypoints)
-    desc = make_descriptor(args.descriptor, args.device)
+    desc = make_descriptor(args.descriptor, args.device, args.chunk_size)
     cuda = args.device == "cuda"
     desc.compute(down, keypoints[: min(64, len(keypoints))], radius)  # warm-up (allocations, kernels)
     if cuda:
@@ -131,8 +135,9 @@ def profile(desc, down, keypoints, radius) -> dict:
     return stages
 
 
-def run_worker(argv: list[str]) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--worker", *argv], capture_output=True, text=True)
+def run_worker(argv: list[str], code: Path | None = None) -> dict:
+    env = dict(os.environ) if code is None else dict(os.environ, RAP_BENCH_CODE=str(code.resolve()))
+    out = subprocess.run([sys.executable, __file__, "--worker", *argv], capture_output=True, text=True, env=env)
     if out.returncode != 0:
         raise SystemExit(f"worker {argv} failed:\n{out.stderr}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -147,9 +152,34 @@ def main() -> None:
     parser.add_argument("--descriptor", default="minispinnet", help=argparse.SUPPRESS)
     parser.add_argument("--device", default="cpu", help=argparse.SUPPRESS)
     parser.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--chunk-size", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--fpfh-baseline", type=Path, default=None,
+                        help="another source tree: its FPFH measured in the same run, as a ratio")
+    parser.add_argument("--chunk-sizes", type=int, nargs="+", default=None,
+                        help="MiniSpinNet keypoints per batch to compare (desc/s and desc per CPU-s)")
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(args)))
+        return
+
+    common = ["--keypoints", str(args.keypoints), "--repeats", str(args.repeats), "--threads", str(args.threads)]
+    if args.fpfh_baseline is not None:
+        print(f"FPFH, {args.keypoints} keypoints, best of {args.repeats}, this tree against {args.fpfh_baseline}")
+        for _ in range(2):  # alternating, so that a drift in the machine's load hits both alike
+            ours = run_worker(common + ["--descriptor", "fpfh"])
+            base = run_worker(common + ["--descriptor", "fpfh"], code=args.fpfh_baseline)
+            print(f"  this tree {ours['keypoints'] / ours['seconds']:.0f} desc/s "
+                  f"({ours['keypoints'] / ours['cpu_seconds']:.0f} per CPU-s), baseline "
+                  f"{base['keypoints'] / base['seconds']:.0f} desc/s ({base['keypoints'] / base['cpu_seconds']:.0f} "
+                  f"per CPU-s): {base['seconds'] / ours['seconds']:.2f}x")
+        return
+    if args.chunk_sizes:
+        print(f"MiniSpinNet CPU, {args.threads} threads, {args.keypoints} keypoints, best of {args.repeats}")
+        for _ in range(2):
+            for chunk in args.chunk_sizes:
+                r = run_worker(common + ["--descriptor", "minispinnet", "--chunk-size", str(chunk)])
+                print(f"  chunk {chunk:>4}: {r['keypoints'] / r['seconds']:.0f} desc/s, "
+                      f"{r['keypoints'] / r['cpu_seconds']:.0f} desc per CPU-s")
         return
 
     import torch
