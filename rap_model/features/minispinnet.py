@@ -181,6 +181,9 @@ class MiniSpinNetDescriptor:
     device: torch device; None = CUDA when available, else CPU.
     chunk_size: keypoints per batch; bounds memory. The patches do not depend on it (one shuffle
         per view); only the convolution kernels, chosen per batch size, round differently (< 1e-6).
+        None: chosen per call by torch's thread count, as measured on the 2-core development machine
+        (`python bench/descriptors.py --chunk-sizes 32 64 128 256 --threads 1`): 64 on one thread
+        (curation's workers; 455-464 desc/s against 365-409 with 256), 256 on more.
     align: "z" (cylinder axis = the view's z axis) or "pca" (smallest principal axis of the patch,
         facing the sensor at the view's origin).
     """
@@ -193,7 +196,7 @@ class MiniSpinNetDescriptor:
         weights: str | os.PathLike | None = None,
         convention: str | None = None,
         device: str | torch.device | None = None,
-        chunk_size: int = 256,
+        chunk_size: int | None = None,
         align: str = "z",
         init_seed: int = 0,
     ):
@@ -201,10 +204,10 @@ class MiniSpinNetDescriptor:
         neighbours_per_patch(self.convention)  # validates
         if align not in ALIGNMENTS:
             raise ValueError(f"unknown MiniSpinNet alignment {align!r}; expected one of {ALIGNMENTS}")
-        if int(chunk_size) < 1:
+        if chunk_size is not None and int(chunk_size) < 1:
             raise ValueError(f"MiniSpinNet chunk_size must be >= 1, got {chunk_size}")
         self.align = align
-        self.chunk_size = int(chunk_size)
+        self.chunk_size = None if chunk_size is None else int(chunk_size)
         self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
         self.init_seed = int(init_seed)
 
@@ -250,9 +253,10 @@ class MiniSpinNetDescriptor:
         cloud = torch.from_numpy(shuffled).to(self.device)
         centres = torch.from_numpy(keypoints).to(self.device)
         out = []
+        chunk = self.chunk_size or (64 if torch.get_num_threads() == 1 else 256)
         with torch.inference_mode(), _ieee_fp32(self.device):
-            for lo in range(0, len(keypoints), self.chunk_size):
-                hi = lo + self.chunk_size
+            for lo in range(0, len(keypoints), chunk):
+                hi = lo + chunk
                 with record_function("minispinnet.ball_query"):
                     neighbours = query(keypoints[lo:hi], radius, neighbours_per_patch(self.convention))
                 with record_function("minispinnet.patches"):
