@@ -19,7 +19,8 @@ from .errors import CurateConfigError, CurationError
 
 Kind = Literal["scan", "submap"]
 # The registered source types (curate.sources): LiDAR recordings, then depth cameras and objects.
-SourceName = Literal["kitti", "folder", "rosbag", "mcap", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet"]
+SourceName = Literal["kitti", "folder", "rosbag", "mcap", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet",
+                     "fragments"]
 UpRule = Literal["auto", "floor", "x", "y", "z", "-x", "-y", "-z"]  # curate.sources.depth
 PoseSource = Literal["auto", "tf", "topic", "file", "kiss-icp"]  # see curate.sources.bags.poses
 TimeUnit = Literal["auto", "s", "ms", "us", "ns"]
@@ -95,6 +96,7 @@ class RecordingConfig:
     max_depth: float | None = None  # metres; farther depth is dropped (None: none dropped)
     up: UpRule = "auto"  # the world's up: auto (mean of the cameras' -y axes) | floor (auto refined by the floor) | x | y | z | -x | -y | -z
     object_points: int = 10000  # modelnet: points sampled on each mesh's surface
+    pair_tolerance: float = 1e-4  # fragments: largest matrix entry by which a pairwise transform may miss the poses
 
 
 @dataclass

@@ -11,7 +11,7 @@
 # `recording:` (the eleven LiDAR datasets beyond KITTI, which curate reads natively): the form a dataset is
 # distributed in and how curate reads it. Keys:
 #   source          the `curate --source` that reads the distributed form as it is: rosbag | mcap | folder | kitti |
-#                   tum | redwood | 3dmatch-rgbd | scannet | modelnet; absent where a conversion is needed first or
+#                   tum | redwood | 3dmatch-rgbd | scannet | modelnet | fragments; absent where a conversion is needed first or
 #                   nothing reads it yet (the entry's comment says which)
 #   up              depth cameras: the world's up axis (x, y, z, -x, -y, -z), auto = mean of the cameras' -y axes, or
 #                   floor = auto refined by the fitted floor plane (curate.sources.depth)
@@ -183,8 +183,9 @@ kitti_carla:
     distributed_as: "RGB-D scenes (7-Scenes, SUN3D, ...) in one layout: SCENE/camera-intrinsics.txt, SCENE/seq-XX/frame-NNNNNN.{color.png,depth.png,pose.txt} (depth in mm, pose camera-to-world 4x4); also the fused fragments cloud_bin_N.ply + gt.log of the registration benchmark"
     source: 3dmatch-rgbd
     # The RGB-D frames are read as they are (`--source 3dmatch-rgbd --root SCENE`; 7-Scenes' own download has no
-    # camera-intrinsics.txt: --intrinsics 585 585 320 240). The fused fragments (cloud_bin_N.ply, gt.log) are
-    # not read yet (`--source fragments`, issue 13). 3DMatch's worlds are the first camera's: up floor.
+    # camera-intrinsics.txt: --intrinsics 585 585 320 240). The fused fragments are read by `--source fragments
+    # --root SCENE` (cloud_bin_N.ply with cloud_bin_N.info.txt camera-to-world poses, as andyzeng/3dmatch-toolbox's
+    # fragment script writes them, or with the benchmark's gt.log pairs). 3DMatch's worlds are the first camera's: up floor.
     max_depth: 6.0
     up: floor
     poses_file: "seq-XX/frame-NNNNNN.pose.txt: 4x4 camera-to-world, one file per frame"
@@ -222,10 +223,13 @@ nss:
   scan:   {n_max: 20, f_max: 1,   d_max: 30.0,  eps_overlap: 0.001, alpha_s: 0.2,  v_d: 0.05, paper_samples: 17275, paper_clouds: 72866}
   recording:
     distributed_as: "NSS (Sun et al. 2023): per building fused point-cloud fragments (.ply) with their ground-truth poses and pose-graph metadata"
-    # Not read yet: NSS gives fragments, not depth frames; the planned `--source fragments` (issue 13) reads
-    # cloud-per-fragment layouts with a pose per fragment.
-    poses_file: "per-fragment ground-truth poses in the dataset's metadata (not read yet)"
-    reference: "https://github.com/eduardohenriquearnold/NSS"
+    source: fragments
+    # `--source fragments --root NSS` (curate.sources.fragments) reads the toolkit's layout: pointclouds/*.ply and
+    # the pose-graph JSON files (ROOT/*.json, e.g. annotation_multiway's original split) whose nodes give each
+    # fragment's global pose; the edges are checked against them. The global frame is z-up (Matterport).
+    up: z
+    poses_file: "pose-graph JSON: per scene BldgX_SceneN, nodes {id, name: BldgX_StageY_SpotZ.ply, tsfm: 4x4 fragment-to-global}, edges {source, target, tsfm: inv(source) @ target, overlap, same_stage}"
+    reference: "https://github.com/GradientSpaces/nss-challenge/blob/HEAD/nss_challenge/evaluate_registration.py"
 modelnet40:
   scenario: "Synthetic; CAD"
   sensor: "-"

@@ -37,6 +37,13 @@ def redwood_sequences(root: str | Path) -> list[str]:
 
 def read_log(path: Path) -> tuple[np.ndarray, list[str]]:
     """(M, 4, 4) matrices of a Redwood .log and, per matrix, where it is ("file:line") for errors."""
+    _, poses, where = read_log_blocks(path)
+    return poses, where
+
+
+def read_log_blocks(path: Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(M, 3) int headers, (M, 4, 4) matrices and "file:line" per block of a .log (Redwood trajectories and
+    3DMatch's gt.log share the format: a line of three integers, then the 4x4 matrix in row order)."""
     try:
         lines = [(n, line.split()) for n, line in enumerate(path.read_text().splitlines(), start=1) if line.strip()]
     except OSError as e:
@@ -45,10 +52,12 @@ def read_log(path: Path) -> tuple[np.ndarray, list[str]]:
         raise CurationError(f"{path}: {len(lines)} non-empty lines is not a whole number of 5-line pose blocks "
                             f"(a line of 3 ints, then 4 rows of the 4x4 matrix)")
     poses, where = np.zeros((len(lines) // 5, 4, 4)), []
+    headers = np.zeros((len(lines) // 5, 3), np.int64)
     for block in range(len(lines) // 5):
         number, header = lines[5 * block]
         if len(header) != 3 or not all(v.lstrip("-").isdigit() for v in header):
             raise CurationError(f"{path}:{number}: expected the block header of three integers, got {' '.join(header)!r}")
+        headers[block] = [int(v) for v in header]
         for row in range(4):
             n, values = lines[5 * block + 1 + row]
             if len(values) != 4:
@@ -58,7 +67,7 @@ def read_log(path: Path) -> tuple[np.ndarray, list[str]]:
             except ValueError:
                 raise CurationError(f"{path}:{n}: not a row of numbers") from None
         where.append(f"{path}:{number}")
-    return poses, where
+    return headers, poses, where
 
 
 def read_o3d_intrinsics(path: Path) -> Intrinsics:
