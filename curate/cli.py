@@ -121,12 +121,15 @@ def synth_parser() -> argparse.ArgumentParser:
                                 "layout; with --container a ROS bag or MCAP).")
     p.add_argument("--out", required=True, type=Path,
                    help="output folder; with --container the recording itself (.bag file, ROS2 bag folder or .mcap file)")
-    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--frames", type=int, default=None, help="frames per sequence (default 200; --indoor: 60)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sequences", nargs="+", default=None,
                    help="sequences to write (default 00 01; the synthetic preset validates on 01); one with --container (default 00)")
     p.add_argument("--distorted", action="store_true",
                    help="write the variant with per-point time and real motion distortion (folder layout, PLY with a t field; with --container: clouds with per-point time) with its undistorted truth, instead of the KITTI layout")
+    p.add_argument("--indoor", action="store_true",
+                   help="write the indoor recording instead: a procedural room seen by a moving depth camera, in the "
+                        "TUM RGB-D layout with its true poses (curate.synth.indoor; one sequence, default 'room')")
     p.add_argument("--container", choices=CONTAINERS, default=None,
                    help="write one sequence as a robot recording (PointCloud2, /tf, /tf_static, odometry) in this container")
     p.add_argument("--layout", default=None, help="PointCloud2 field layout of the clouds (--container; default velodyne; see curate.sources.bags.pointcloud2.DRIVER_LAYOUTS)")
@@ -134,6 +137,21 @@ def synth_parser() -> argparse.ArgumentParser:
     p.add_argument("--organized", action="store_true", help="organized clouds, height = beams, NaN for missing returns (--container)")
     p.add_argument("--split-every", type=int, default=None, help="rosbag1: a new bag part every N scans, like rosbag record --split")
     return p
+
+
+def _run_synth_indoor(args) -> int:
+    from .synth.indoor import write_indoor
+
+    if args.container is not None or args.distorted:
+        raise CurationError("synth --indoor writes the TUM RGB-D layout: --container and --distorted do not apply")
+    sequences = args.sequences or ["room"]
+    if len(sequences) != 1:
+        raise CurationError(f"synth --indoor writes one sequence (got {' '.join(sequences)})")
+    info = write_indoor(args.out, frames=60 if args.frames is None else args.frames, seed=args.seed, sequence=sequences[0])
+    k = info["intrinsics"]
+    print(f"wrote indoor recording {args.out / sequences[0]} ({info['frames']} depth frames, TUM layout); curate it with "
+          f"--dataset rgbd --source tum --intrinsics {k['fx']} {k['fy']} {k['cx']} {k['cy']}")
+    return 0
 
 
 def inspect_parser() -> argparse.ArgumentParser:
@@ -207,6 +225,9 @@ def run_synth(argv: list[str]) -> int:
     from .synth.layouts import write_synthetic
 
     args = synth_parser().parse_args(argv)
+    if args.indoor:
+        return _run_synth_indoor(args)
+    args.frames = 200 if args.frames is None else args.frames
     given = {key: value for key, value in [("layout", args.layout), ("stamp_at", args.stamp_at),
                                            ("organized", args.organized or None)] if value is not None}
     if args.container is None:

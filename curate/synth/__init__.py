@@ -9,4 +9,5 @@ spinning LiDAR driving along the road at 5-10 m/s is ray-cast with open3d's Rayc
   layouts.py      write_synthetic: the KITTI layout, or the distorted folder layout with its truth
   bags.py         write_synthetic_bag: one sequence as a ROS1 bag, ROS2 bag or bare MCAP recording
   bag_writers.py  the ROS messages and the container writers bags.py writes them with
+  indoor.py       write_indoor: a procedural room seen by a moving depth camera, in the TUM RGB-D layout
 """
