@@ -20,7 +20,7 @@ from .errors import CurateConfigError, CurationError
 Kind = Literal["scan", "submap"]
 # The registered source types (curate.sources): LiDAR recordings, then depth cameras and objects.
 SourceName = Literal["kitti", "folder", "rosbag", "mcap", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet",
-                     "fragments"]
+                     "fragments", "scannetpp"]
 UpRule = Literal["auto", "floor", "x", "y", "z", "-x", "-y", "-z"]  # curate.sources.depth
 PoseSource = Literal["auto", "tf", "topic", "file", "kiss-icp"]  # see curate.sources.bags.poses
 TimeUnit = Literal["auto", "s", "ms", "us", "ns"]

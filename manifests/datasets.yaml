@@ -11,7 +11,7 @@
 # `recording:` (the eleven LiDAR datasets beyond KITTI, which curate reads natively): the form a dataset is
 # distributed in and how curate reads it. Keys:
 #   source          the `curate --source` that reads the distributed form as it is: rosbag | mcap | folder | kitti |
-#                   tum | redwood | 3dmatch-rgbd | scannet | modelnet | fragments; absent where a conversion is needed first or
+#                   tum | redwood | 3dmatch-rgbd | scannet | scannetpp | modelnet | fragments; absent where a conversion is needed first or
 #                   nothing reads it yet (the entry's comment says which)
 #   up              depth cameras: the world's up axis (x, y, z, -x, -y, -z), auto = mean of the cameras' -y axes, or
 #                   floor = auto refined by the fitted floor plane (curate.sources.depth)
@@ -212,11 +212,16 @@ scannetpp:
   scan:   {n_max: 24, f_max: 1,   d_max: 15.0,  eps_overlap: 0.01,  alpha_s: 0.5,  v_d: 0.02, paper_samples: 9306, paper_clouds: 101743}
   recording:
     distributed_as: "per scene Faro laser scans (scans/), DSLR images with COLMAP poses, iPhone RGB-D video (iphone/rgb.mkv, depth.bin, pose_intrinsic_imu.json)"
-    # Not read yet: no ScanNet++ reader. The paper's 101,743 clouds for 9,306 scan samples suggest the iPhone
-    # depth frames (192x256 LiDAR depth in mm, poses camera-to-world in pose_intrinsic_imu.json); exporting them
-    # as depth/N.png + pose/N.txt + intrinsic/intrinsic_depth.txt would let --source scannet read them.
-    poses_file: "iphone/pose_intrinsic_imu.json (per frame camera-to-world pose and intrinsics); dslr/colmap/ for the DSLR images"
-    reference: "https://kaldir.vc.in.tum.de/scannetpp/documentation"
+    source: scannetpp
+    # The paper's scan samples come from the iPhone captures: 101,743 clouds for 9,306 scan samples (F = 1, about
+    # 11 views each) is far more than the few Faro scans per scene, and each view is one depth frame. They are
+    # read as the toolkit (scannetpp/scannetpp) leaves them: iphone/prepare_iphone_data.py (extract_depth) writes
+    # iphone/depth/frame_NNNNNN.png (256x192 LiDAR depth, mm); `--source scannetpp --root data/` reads those with
+    # each frame's ARKit `aligned_pose` (camera-to-world) and `intrinsic` (scaled from the RGB video's resolution
+    # to the depth's, as iphone/arkit_pcl.py does) from pose_intrinsic_imu.json. The aligned world is z-up.
+    up: z
+    poses_file: "iphone/pose_intrinsic_imu.json (per frame aligned_pose camera-to-world, intrinsic, timestamp); dslr/colmap/ for the DSLR images"
+    reference: "https://github.com/scannetpp/scannetpp/blob/HEAD/iphone/arkit_pcl.py"
 nss:
   scenario: "USA; office & construction site"
   sensor: Matterport camera

@@ -6,7 +6,8 @@
 - "rosbag", "mcap": RecordingSource (ROS1 bags, ROS2 bag folders, bare MCAP; curate.sources.bags), read
   from the RecordingIndex its prepare step builds once per recording;
 - "synthetic": what `curate synth` wrote (curate.sources.synthetic);
-- depth cameras (curate.sources.depth: back-projection, gravity): "tum", "redwood", "3dmatch-rgbd", "scannet";
+- depth cameras (curate.sources.depth: back-projection, gravity): "tum", "redwood", "3dmatch-rgbd", "scannet",
+  "scannetpp" (its iPhone captures);
 - "modelnet": ModelNet40 meshes as two partial views per object (curate.sources.modelnet);
 - "fragments": fused fragments with poses, 3DMatch's and NSS's (curate.sources.fragments).
 """
@@ -14,7 +15,7 @@
 from __future__ import annotations
 
 # each registers its source type
-from . import folder, fragments, kitti, modelnet, redwood, scannet, synthetic, threedmatch_rgbd, tum  # noqa: F401
+from . import folder, fragments, kitti, modelnet, redwood, scannet, scannetpp, synthetic, threedmatch_rgbd, tum  # noqa: F401
 from .bags import source as _bags  # noqa: F401
 from .folder import FolderSource
 from .kitti import KittiSource

@@ -23,7 +23,7 @@ CONFIG_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic",  # 
                "up", "max_depth", "depth_scale")
 DOC_KEYS = ("distributed_as", "poses_file", "reference")  # documentation, required in every mapping
 NUMBER_KEYS = ("max_depth", "depth_scale")  # depth cameras
-SOURCES = ("rosbag", "mcap", "folder", "kitti", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet", "fragments")
+SOURCES = ("rosbag", "mcap", "folder", "kitti", "tum", "redwood", "3dmatch-rgbd", "scannet", "modelnet", "fragments", "scannetpp")
 BAG_SOURCES = ("rosbag", "mcap")
 
 
