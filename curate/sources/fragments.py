@@ -239,5 +239,6 @@ register(SourceType(
     open=FragmentSource,
     prepare=prepare_recording,
     options=(SourceOption("--pair-tolerance", "pair_tolerance", "fragments: largest entry by which a pairwise "
-                          "transform may differ from the resolved poses", type=float),),
+                          "transform may differ from the resolved poses (--up above applies to fragments too)",
+                          type=float),),
 ))
