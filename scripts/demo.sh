@@ -3,7 +3,10 @@
 #   a synthetic robot recording (ray-cast town, 64 beams, ~120k points per motion-distorted sweep; two ROS2
 #   bags with mcap storage: PointCloud2 with per-point time, /tf, /tf_static, odometry, IMU)
 #   -> curated scan and submap samples (poses from /tf, sweeps deskewed; shards + manifest + report PNGs)
-#   -> a tiny RAP model trained for a few steps on sequence 00
+#   -> beside it, the embedded indoor recording (a procedural room seen by a moving depth camera, TUM RGB-D
+#      layout) curated as depth-camera scan samples (--source tum, gravity from the fitted floor)
+#   -> a tiny RAP model trained for a few steps on the mixture of the two (sequence 00 and the indoor room's
+#      training samples; data.manifests weights: the indoor set drawn twice per epoch)
 #   -> exported (native and RAP formats)
 #   -> used to register the held-back samples of sequence 01, with the paper's metrics printed.
 # Usage: bash scripts/demo.sh [OUT_DIR]   (default demo_out; re-running resumes / reuses what is there)
@@ -21,9 +24,18 @@ curate --dataset synthetic --source rosbag --root "$OUT/recording" --out "$OUT/c
        --set submap.search.f_max=8 --set output.store_dense=true
 curate inspect "$OUT/curated"
 
-rap-train --config configs/tiny.yaml --resume auto "data.manifests=[{path: $OUT/curated}]" "out_dir=$OUT/run" \
+[ -f "$OUT/recording-indoor/room/truth.json" ] || curate synth --indoor --out "$OUT/recording-indoor" --frames 16 --seed 0
+# 5 cm voxels (the rgbd preset's 2 cm cost 6x the descriptor time); the FPFH patch radius is set to the outdoor
+# set's (20 x 0.25 m = 100 x 0.05 m) because training takes one descriptor, radius included, over its manifests.
+curate --dataset rgbd --source tum --root "$OUT/recording-indoor" --out "$OUT/curated-indoor" --kind scan --seed 0 \
+       --workers "$WORKERS" --intrinsics 262.5 262.5 159.5 119.5 \
+       --set features.voxel_size=0.05 --set features.patch_radius_factor=100
+curate inspect "$OUT/curated-indoor"
+
+rap-train --config configs/tiny.yaml --resume auto \
+          "data.manifests=[{path: $OUT/curated, weight: 1.0}, {path: $OUT/curated-indoor, weight: 2.0}]" "out_dir=$OUT/run" \
           loop.epochs=6 loop.val_every=0 data.max_tokens=4000
 rap-export "$OUT/run" --format native --out "$OUT/export/native"
 rap-export "$OUT/run" --format rap --out "$OUT/export/rap_checkpoint.pt"
 rap-eval "$OUT/export/rap_checkpoint.pt" --manifest "$OUT/curated" --split val --samples 8
-echo "demo: curated data in $OUT/curated (report: $OUT/curated/report), run in $OUT/run, models in $OUT/export"
+echo "demo: curated data in $OUT/curated and $OUT/curated-indoor (reports: */report), run in $OUT/run, models in $OUT/export"
