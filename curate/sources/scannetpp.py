@@ -43,10 +43,12 @@ def _rgb_width(iphone: Path) -> tuple[int, str]:
     frames = sorted((iphone / "rgb").glob("frame_*.jpg")) if (iphone / "rgb").is_dir() else []
     if not frames:
         return IPHONE_RGB_WIDTH, "ScanNet++ iPhone video width (no rgb/ frame)"
-    from PIL import Image
+    import open3d as o3d
 
-    with Image.open(frames[0]) as image:
-        return int(image.size[0]), str(frames[0].resolve())
+    image = np.asarray(o3d.io.read_image(str(frames[0])))
+    if image.ndim < 2:
+        raise CurationError(f"{frames[0]}: cannot read the RGB frame (its width scales the intrinsics)")
+    return int(image.shape[1]), str(frames[0].resolve())
 
 
 class ScanNetPPSource(DepthFrameSource):

@@ -94,3 +94,16 @@ def test_bad_scannetpp_input(tmp_path, capsys):
                         "--workers", "1", "--no-progress"]) == 2
     message = capsys.readouterr().err.strip().splitlines()[-1]
     assert "frame_000010" in message and "not finite" in message
+
+
+def test_the_rgb_frames_width_scales_the_intrinsics(tmp_path):
+    import open3d as o3d
+
+    scene = tmp_path / "scene"
+    write_scene(scene)  # intrinsics at 1920 px
+    (scene / "iphone" / "rgb").mkdir()
+    o3d.io.write_image(str(scene / "iphone" / "rgb" / "frame_000000.jpg"),
+                       o3d.geometry.Image(np.zeros((720, 960, 3), np.uint8)))  # a 960 px RGB video: scale 640 / 960
+    source = open_source("scannetpp", tmp_path, "scene", source="scannetpp")
+    assert source.frame_intrinsics[0].fx == pytest.approx(REDWOOD_K.fx * 2)
+    assert source.describe()["intrinsics_per_frame"]["scale"] == pytest.approx(640 / 960)
