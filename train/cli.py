@@ -3,6 +3,7 @@
     rap-train --config FILE [key=value ...] [--resume auto|none|CHECKPOINT]
     rap-export CHECKPOINT --format native|rap --out PATH [--ema | --no-ema]
     rap-eval MODEL --manifest DIR [--split val] [--samples N] [--steps K] [--generations G]
+    rap-eval [MODEL] --manifest DIR --protocol paper [--method rap|fpfh-ransac|identity ...] [--out DIR]
 
 rap-train
   --config FILE   YAML config (train.config; configs/tiny.yaml and configs/rap_10.yaml are examples);
@@ -34,6 +35,12 @@ rap-eval
   registers the first --samples samples of --split with the rigidity-forcing sampler and prints the
   flow-matching loss and the paper's multi-view metrics (edge and graph success at 15 degrees /
   2.5 % of the registered cloud's longest axis, RE and TE).
+  --protocol paper: registers the same samples with each --method (default rap and the classical
+  fpfh-ransac baseline; identity: the views left in place) and prints, per method, pairwise success
+  per benchmark with its criterion (train.protocols), multi-view edge and graph success and
+  sparse-view (3 <= N <= 12) RE / TE / Chamfer per dataset; writes eval.json, eval.md and ecdf.png
+  (ECDF of RE and normalized TE) to --out. --assign DATASET=BENCHMARK scores another dataset's
+  pairs by a benchmark's criterion (e.g. synthetic=KITTI).
 
 Exit codes (all commands): 0 done; 2 bad config, data, checkpoint, launch environment or command
 line (one line on stderr: the project's bad-input errors, `_BAD_INPUT`); 4 stopped after
@@ -55,6 +62,7 @@ from rap_model.config_io import ConfigError
 
 from .distributed import EXIT_PREEMPTED, LaunchError
 from .errors import TrainDataError
+from .evaluate import METHODS
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 4
@@ -156,7 +164,8 @@ def export_checkpoint(checkpoint: str | Path, format: str, out: str | Path, ema:
 def evaluate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rap-eval", description="Register held-back curated samples with an exported "
                                 "model and print the paper's metrics.")
-    p.add_argument("model", type=Path, help="exported model: native folder or RAP checkpoint file")
+    p.add_argument("model", type=Path, nargs="?", help="exported model: native folder or RAP checkpoint file "
+                   "(not needed when only baselines are evaluated)")
     p.add_argument("--manifest", required=True, action="append", type=Path, help="curated folder or manifest (repeatable)")
     p.add_argument("--split", default="val", choices=["train", "val"])
     p.add_argument("--samples", type=_at_least(0), default=32, help="samples to register (the split's first ones)")
@@ -166,6 +175,16 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-tokens", type=_at_least(1), default=110_000, help="tokens per batch")
     p.add_argument("--seed", type=_at_least(0), default=0)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--protocol", default="validation", choices=["validation", "paper"],
+                   help="validation: loss and multi-view metrics (as during training); paper: the paper's "
+                        "per-benchmark tables for each --method")
+    p.add_argument("--method", action="append", choices=list(METHODS), default=None,
+                   help="paper protocol: a registration method (repeatable; default rap and fpfh-ransac, "
+                        "or fpfh-ransac alone without a model)")
+    p.add_argument("--assign", action="append", default=[], metavar="DATASET=BENCHMARK",
+                   help="paper protocol: score DATASET's pairs by BENCHMARK's criterion (e.g. synthetic=KITTI)")
+    p.add_argument("--out", type=Path, default=Path("rap-eval"),
+                   help="paper protocol: folder for eval.json, eval.md and ecdf.png (default ./rap-eval)")
     return p
 
 
@@ -189,6 +208,10 @@ def evaluate_main(argv: list[str] | None = None) -> int:
 
 
 def _evaluate(args) -> int:
+    if args.protocol == "paper":
+        return _evaluate_paper(args)
+    if args.model is None:
+        raise TrainDataError("rap-eval: the validation protocol needs a MODEL")
     from rap_model.canonical import CanonicalConfig
     from rap_model.checkpoint import check_descriptor, load_checkpoint
     from rap_model.flow import build_time_sampler
@@ -219,6 +242,44 @@ def _evaluate(args) -> int:
                         ("te_norm_median", "TE median / extent")):
         if name in metrics:
             print(f"  {label:<22} {metrics[name]:.4f}")
+    return 0
+
+
+def _evaluate_paper(args) -> int:
+    from rap_model.checkpoint import check_descriptor, load_checkpoint
+    from rap_model.sampling import SamplerConfig
+
+    from .distributed import init_distributed
+    from .eval_report import markdown, plot_ecdf, summarize, write_report
+    from .evaluate import evaluate_method, load_eval_samples
+    from .protocols import parse_assignments
+
+    methods = args.method or (["rap", "fpfh-ransac"] if args.model is not None else ["fpfh-ransac"])
+    if "rap" in methods and args.model is None:
+        raise TrainDataError("rap-eval: --method rap needs a MODEL")
+    try:
+        assign = parse_assignments(args.assign)
+    except ValueError as error:
+        raise TrainDataError(str(error)) from None
+    samples = load_eval_samples(args.manifest, args.split, args.samples)
+    options = {"seed": args.seed, "max_tokens": args.max_tokens,
+               "sampler": SamplerConfig(steps=args.steps, n_generations=args.generations,
+                                        rigidity_forcing=not args.no_rigidity_forcing)}
+    if "rap" in methods:
+        model = load_checkpoint(args.model)
+        descriptors = {(s.sample.meta["descriptor"]["name"], s.sample.features.shape[1]) for s in samples}
+        for name, dim in descriptors:
+            check_descriptor(model.config, name, dim)
+        options["dist"] = init_distributed(args.device)
+        options["model"] = model.to(options["dist"].device)
+    results = [evaluate_method(method, samples, assign, **options) for method in methods]
+    summaries = [summarize(result) for result in results]
+    json_path, md_path = write_report(summaries, args.out)
+    png = plot_ecdf(results, args.out / "ecdf.png")
+    print(f"rap-eval: {len(samples)} {args.split} samples of {', '.join(map(str, args.manifest))}; "
+          f"{', '.join(methods)}")
+    print(markdown(summaries), end="")
+    print(f"rap-eval: wrote {json_path}, {md_path}, {png}")
     return 0
 
 

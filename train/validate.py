@@ -57,6 +57,7 @@ class ValidationConfig(SamplerConfig):
 
 @dataclass
 class _ValSample:
+    sample_id: int
     sample: Sample
     canonical: CanonicalSample
 
@@ -124,18 +125,11 @@ def validate(
                 sample_sum += float(step.per_sample_loss.sum())
                 n_tokens += packed.n_tokens
                 n_samples += packed.n_samples
-            for batch, packed, generator, skipped in _batches(sampling_batches, open_sample, canonical, dist, seed, 1):
+            for _, sample, poses, skipped in _registered(model, sampling_batches, open_sample, config, canonical,
+                                                         dist, seed):
                 bad += skipped
-                if packed is None:
-                    continue
-                result = sample_flow(model, packed, config, generator)
-                rotations = result.rotations.double().cpu().numpy()
-                translations = result.translations.double().cpu().numpy()
-                view_offsets = packed.cu_sample_views.tolist()
-                for i, item in enumerate(batch):
-                    views = slice(view_offsets[i], view_offsets[i + 1])
-                    poses = lift_poses(item.canonical, rotations[views], translations[views])
-                    scores.append(score_registration(item.sample, poses))
+                if sample is not None:
+                    scores.append(score_registration(sample, poses))
     finally:
         model.train(was_training)
 
@@ -147,6 +141,41 @@ def validate(
     if all_scores:
         metrics.update(_summary(all_scores))
     return metrics
+
+
+def register_samples(model: torch.nn.Module, open_sample: Callable[[int], Sample], ids: Sequence[int],
+                     tokens: Sequence[int], *, config: SamplerConfig, canonical: CanonicalConfig, max_tokens: int,
+                     dist: Distributed, seed: int) -> dict[int, np.ndarray]:
+    """{sample id: metric poses (N, 4, 4) anchor-from-view} of the readable samples among `ids`
+    that this rank registers, with the noise `validate` uses for its sampling part."""
+    if len(ids) != len(tokens):
+        raise ValueError(f"register_samples: {len(ids)} sample ids but {len(tokens)} token counts")
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            return {sample_id: poses for sample_id, sample, poses, _ in _registered(
+                model, _pack(ids, tokens, max_tokens), open_sample, config, canonical, dist, seed) if sample is not None}
+    finally:
+        model.train(was_training)
+
+
+def _registered(model, batches: list, open_sample: Callable[[int], Sample], config: SamplerConfig,
+                canonical: CanonicalConfig, dist: Distributed, seed: int):
+    """Per registered sample: (id, sample, metric poses, 0); per batch with unreadable samples also
+    (None, None, None, their number). The sampling noise of batch b is stream 1 of `_batches`."""
+    for batch, packed, generator, skipped in _batches(batches, open_sample, canonical, dist, seed, 1):
+        if skipped:
+            yield None, None, None, skipped
+        if packed is None:
+            continue
+        result = sample_flow(model, packed, config, generator)
+        rotations = result.rotations.double().cpu().numpy()
+        translations = result.translations.double().cpu().numpy()
+        view_offsets = packed.cu_sample_views.tolist()
+        for i, item in enumerate(batch):
+            views = slice(view_offsets[i], view_offsets[i + 1])
+            yield item.sample_id, item.sample, lift_poses(item.canonical, rotations[views], translations[views]), 0
 
 
 def _summary(scores: list[EdgeScores]) -> dict[str, float]:
@@ -191,8 +220,8 @@ def _open(ids: list[int], open_sample: Callable[[int], Sample],
         try:
             sample = open_sample(sample_id)
             views = sample.views()
-            items.append(_ValSample(sample, canonicalize([v.keypoints for v in views], [v.features for v in views],
-                                                         sample.poses, train=False, config=canonical)))
+            items.append(_ValSample(sample_id, sample, canonicalize(
+                [v.keypoints for v in views], [v.features for v in views], sample.poses, train=False, config=canonical)))
         except (ArchiveError, ValueError) as error:
             print(f"rap-train: warning: validation sample {sample_id} skipped: {error}", file=sys.stderr, flush=True)
     return items, len(ids) - len(items)
