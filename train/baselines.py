@@ -58,6 +58,13 @@ def fpfh_ransac_poses(sample: Sample, config: FpfhRansacConfig = FpfhRansacConfi
     """Poses (N, 4, 4), view 0's frame, of the sample's views by FPFH + RANSAC + ICP (module docstring)."""
     import open3d as o3d
 
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # not a warning per failed pair
+        return _fpfh_ransac_poses(sample, config, seed)
+
+
+def _fpfh_ransac_poses(sample: Sample, config: FpfhRansacConfig, seed: int) -> np.ndarray:
+    import open3d as o3d
+
     clouds = registered_points(sample)
     voxel = config.voxel_size if config.voxel_size is not None else 2.0 * adaptive_voxel_size(clouds)
     prepared = [_prepare(points, voxel, config) for points in clouds]
