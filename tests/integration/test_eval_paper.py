@@ -1,0 +1,62 @@
+"""rap-eval --protocol paper end to end: a tiny model trained on the curated synthetic data and the
+baselines, scored on the held-back samples; tables, JSON and ECDF written; reruns identical; bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from train.cli import evaluate_main, export_main, train_main
+
+REPO = Path(__file__).resolve().parents[2]
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def tiny_model(curated_synthetic, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("eval_paper")
+    assert train_main(["--config", str(REPO / "configs" / "tiny.yaml"), f"data.manifests=[{{path: {curated_synthetic}}}]",
+                       f"out_dir={root / 'run'}", "loop.max_steps=2", "loop.tensorboard=false",
+                       "validation.sampling_samples=0"]) == 0
+    assert export_main([str(root / "run"), "--format", "native", "--out", str(root / "model")]) == 0
+    return root / "model"
+
+
+def run_eval(model, manifest, out, *extra) -> int:
+    args = [] if model is None else [str(model)]
+    return evaluate_main([*args, "--manifest", str(manifest), "--protocol", "paper", "--samples", "3", "--steps", "2",
+                          "--device", "cpu", "--out", str(out), *extra])
+
+
+def test_paper_protocol_tables_for_the_model_and_the_baselines(tiny_model, curated_synthetic, tmp_path, capsys):
+    methods = ["--method", "rap", "--method", "fpfh-ransac", "--method", "identity"]
+    assert run_eval(tiny_model, curated_synthetic, tmp_path / "a", *methods, "--assign", "synthetic=KITTI") == 0
+    printed = capsys.readouterr().out
+    assert "Multi-view registration success" in printed and "| fpfh-ransac | synthetic |" in printed
+    summaries = json.loads((tmp_path / "a" / "eval.json").read_text())
+    assert [s["method"] for s in summaries] == ["rap", "fpfh-ransac", "identity"]
+    for summary in summaries:
+        assert summary["samples"] == 3 and set(summary["multiview"]) == {"synthetic"}
+        view = summary["multiview"]["synthetic"]
+        assert 0.0 <= view["graph_success"] <= view["edge_success"] <= 1.0 and view["edges"] >= 3
+    assert (tmp_path / "a" / "eval.md").read_text() in printed
+    assert (tmp_path / "a" / "ecdf.png").stat().st_size > 0
+
+    # Same samples, seeds and model: the same numbers (registration times aside).
+    assert run_eval(tiny_model, curated_synthetic, tmp_path / "b", *methods, "--assign", "synthetic=KITTI") == 0
+    again = json.loads((tmp_path / "b" / "eval.json").read_text())
+    for first, second in zip(summaries, again):
+        first.pop("seconds"), second.pop("seconds")
+        assert first == second
+
+
+def test_paper_protocol_bad_input(tiny_model, curated_synthetic, tmp_path, capsys):
+    assert run_eval(None, curated_synthetic, tmp_path, "--method", "rap") == 2
+    assert "--method rap needs a MODEL" in capsys.readouterr().err
+    assert run_eval(None, curated_synthetic, tmp_path, "--method", "identity", "--assign", "synthetic=Mars") == 2
+    assert "synthetic=Mars" in capsys.readouterr().err
+    assert run_eval(tiny_model, tmp_path / "missing", tmp_path) == 2
+    assert "missing" in capsys.readouterr().err
