@@ -1,7 +1,8 @@
 """Training-side benchmark: token planner packing, loader throughput, optimizer overhead.
 
     OMP_NUM_THREADS=1 python -m bench.train                  # all three, about 20 minutes on one CPU core
-    OMP_NUM_THREADS=1 python -m bench.train --skip-optimizer # planner and loader only, under a minute
+    OMP_NUM_THREADS=1 python -m bench.train --skip-optimizer # planner, loader and trainer overhead
+    OMP_NUM_THREADS=1 python -m bench.train --only-overhead  # trainer overhead alone, a few minutes
 
 1. Planner: fill (tokens per batch / max_tokens) and rank imbalance (max / mean estimated cost per
    step) on a paper-like distribution (2-16 views of 200-5,000 tokens) at 110k tokens per GPU, for 1,
@@ -23,6 +24,14 @@
    of every layer) and multiplied by the depth: rap_10's layers are identical, and a full CPU Muon
    step takes a quarter of an hour. torch's Muon runs Newton-Schulz in bf16,
    which CPUs without bf16 instructions emulate slowly; the FLOP ratio is printed alongside.
+4. Trainer overhead: tokens/s of `Trainer.train_step` (its reductions, per-step generator, loss
+   scaling, gradient clipping, lr schedule, EMA when configured, counters) against a bare loop of
+   forward + backward + optimizer step + zero_grad over the very same model, optimizers and batch
+   (one planner batch of a small archive, loaded once: the loader is section 2's business). The two
+   are timed alternately, --overhead-repeats times each, and compared by their medians, so that
+   load from other processes hits both alike. Target: the trainer within 10 % of the bare loop.
+
+(Over 350 lines: the four sections share the archive writer, the batch builder and the timers.)
 """
 
 from __future__ import annotations
@@ -52,8 +61,9 @@ VIEWS = (2, 16)
 VIEW_TOKENS = (200, 5000)
 
 
-def paper_like_views(rng: np.random.Generator, count: int) -> list[np.ndarray]:
-    return [rng.integers(VIEW_TOKENS[0], VIEW_TOKENS[1] + 1, rng.integers(VIEWS[0], VIEWS[1] + 1)) for _ in range(count)]
+def paper_like_views(rng: np.random.Generator, count: int, views: tuple[int, int] = VIEWS,
+                     view_tokens: tuple[int, int] = VIEW_TOKENS) -> list[np.ndarray]:
+    return [rng.integers(view_tokens[0], view_tokens[1] + 1, rng.integers(views[0], views[1] + 1)) for _ in range(count)]
 
 
 def planner_arrays(views: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -92,10 +102,11 @@ def bench_planner(samples: int, seed: int) -> dict:
 
 # ---------------------------------------------------------------- 2. loader
 
-def write_realistic_archive(out: Path, count: int, seed: int, descriptor_dim: int = 32) -> Path:
+def write_realistic_archive(out: Path, count: int, seed: int, descriptor_dim: int = 32,
+                            view_tokens: tuple[int, int] = VIEW_TOKENS) -> Path:
     rng = np.random.default_rng(seed)
     with ShardWriter(out, "bench-00-scan", 16, 2 * 10**9) as writer:
-        for i, sizes in enumerate(paper_like_views(rng, count)):
+        for i, sizes in enumerate(paper_like_views(rng, count, view_tokens=view_tokens)):
             poses = np.tile(np.eye(4), (len(sizes), 1, 1))
             for pose in poses:
                 pose[:3, :3] = uniform_rotation(rng)
@@ -284,6 +295,57 @@ def bench_optimizer(batch_tokens: float, batch_pairs: float) -> dict:
             "flop_fraction": ns_flops / step_flops}
 
 
+# ---------------------------------------------------------------- 4. trainer overhead
+
+def bench_trainer_overhead(out: Path, model_name: str, max_tokens: int, repeats: int, seed: int) -> dict:
+    from train.config import load_config
+    from train.distributed import StopSignals, init_distributed
+    from train.trainer import Trainer
+
+    print(f"\n4. trainer overhead: model {model_name}, one batch of <= {max_tokens:,} tokens, {repeats} steps each")
+    shutil.rmtree(out, ignore_errors=True)
+    manifest = write_realistic_archive(out / "data", 24, seed, descriptor_dim=33, view_tokens=(100, 400))
+    config = load_config(None, [f"data.manifests=[{{path: {manifest.parent}}}]", f"out_dir={out / 'run'}",
+                                f"model.name={model_name}", f"data.max_tokens={max_tokens}", "data.loader_workers=0",
+                                "loop.tensorboard=false", "loop.progress=false", "device=cpu", f"seed={seed}"])
+    dist = init_distributed("cpu")
+    with StopSignals(config.loop.preempt_exit_timeout_s) as stop:
+        trainer = Trainer(config, dist, stop)
+        plan = trainer.start_epoch()
+        micro_batches = next(iter(trainer.batches()))
+        batch = micro_batches[0].batch
+        model, optimizers, sampler = trainer.model, trainer.optimizers, trainer.time_sampler
+
+        def bare() -> None:
+            out = flow_matching_step(model, batch, sampler, torch.Generator().manual_seed(0), config.flow.weighting)
+            out.loss.backward()
+            optimizers.step()
+            optimizers.zero_grad(set_to_none=True)
+
+        def managed() -> None:
+            trainer.train_step(micro_batches, plan)
+
+        bare(), managed()  # warm-up: optimizer states, allocator
+        times: dict[str, list[float]] = {"bare loop": [], "Trainer.train_step": []}
+        for _ in range(repeats):
+            for name, fn in (("bare loop", bare), ("Trainer.train_step", managed)):
+                start = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - start)
+    dist.close()
+    shutil.rmtree(out, ignore_errors=True)
+    rates = {name: batch.n_tokens / statistics.median(t) for name, t in times.items()}
+    for name, t in times.items():
+        print(f"  {name:20s} median {statistics.median(t):.3f} s (min {min(t):.3f}, max {max(t):.3f}) "
+              f"= {rates[name]:,.0f} tokens/s")
+    ratio = rates["Trainer.train_step"] / rates["bare loop"]
+    # The fastest step of each is the one least disturbed by other processes on a shared machine.
+    best = min(times["bare loop"]) / min(times["Trainer.train_step"])
+    print(f"  {batch.n_tokens} tokens in {batch.n_samples} samples; EMA {config.optim.ema_decay}; "
+          f"trainer / bare loop = {ratio:.3f} by medians, {best:.3f} by fastest steps")
+    return {"ratio": ratio, "ratio_fastest": best}
+
+
 # ---------------------------------------------------------------- main
 
 def main() -> None:
@@ -293,14 +355,26 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "rap-bench-train")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip-optimizer", action="store_true")
+    parser.add_argument("--only-overhead", action="store_true", help="run section 4 alone")
+    parser.add_argument("--overhead-model", default="small", help="model of section 4")
+    parser.add_argument("--overhead-tokens", type=int, default=4000, help="max tokens of section 4's batch")
+    parser.add_argument("--overhead-repeats", type=int, default=15)
     args = parser.parse_args()
     torch.set_num_threads(1)
 
+    overhead = bench_trainer_overhead(args.out / "overhead", args.overhead_model, args.overhead_tokens,
+                                      args.overhead_repeats, args.seed)
+    if args.only_overhead:
+        print(f"\nsummary: trainer at {overhead['ratio']:.1%} of the bare loop's tokens/s by medians, "
+              f"{overhead['ratio_fastest']:.1%} by fastest steps (>= 90 %)")
+        return
     planner = bench_planner(args.samples, args.seed)
     loader = bench_loader(args.out, args.loader_samples, args.seed)
     optimizer = None if args.skip_optimizer else bench_optimizer(planner["batch_tokens"], planner["batch_pairs"])
 
     print("\nsummary (targets):")
+    print(f"  trainer at {overhead['ratio']:.1%} of the bare loop's tokens/s by medians, "
+          f"{overhead['ratio_fastest']:.1%} by fastest steps (>= 90 %)")
     print(f"  planner at 32 ranks: fill {planner['fill']:.2%} (>= 95 %), imbalance {planner['imbalance']:.3f} (<= 1.10)")
     print(f"  loader per worker: {loader['per_worker'] / loader['need']:.1f}x one GPU's consumption (>= 3x)")
     if optimizer is not None:
