@@ -42,10 +42,10 @@ class MethodResult:
     seconds: float  # wall time of the registrations (not the scoring)
 
 
-def load_eval_samples(manifests: Sequence[str | Path], split: str = "val", limit: int | None = None,
-                      datasets: Sequence[str] | None = None) -> list[EvalSample]:
-    """The first `limit` samples of `split` (in manifest order, manifest after manifest), optionally
-    only those of `datasets`; TrainDataError when there are none."""
+def load_eval_samples(manifests: Sequence[str | Path], split: str = "val", limit: int | None = None
+                      ) -> list[EvalSample]:
+    """The first `limit` samples of `split` (in manifest order, manifest after manifest);
+    TrainDataError when there are none."""
     out: list[EvalSample] = []
     for manifest in manifests:
         path = manifest_path(manifest)
@@ -55,18 +55,17 @@ def load_eval_samples(manifests: Sequence[str | Path], split: str = "val", limit
         for key, dataset in zip(table.column("key").to_pylist(), table.column("dataset").to_pylist()):
             if limit is not None and len(out) >= limit:
                 return out
-            if datasets is None or dataset in datasets:
-                out.append(EvalSample(path, dataset, reader.open(key)))
+            out.append(EvalSample(path, dataset, reader.open(key)))
     if not out:
-        raise TrainDataError(f"{', '.join(map(str, manifests))}: no {split} samples to evaluate"
-                             + (f" of datasets {', '.join(datasets)}" if datasets else ""))
+        raise TrainDataError(f"{', '.join(map(str, manifests))}: no {split} samples to evaluate")
     return out
 
 
 def estimate_poses(method: str, samples: Sequence[EvalSample], *, model=None, sampler: SamplerConfig = SamplerConfig(),
                    max_tokens: int = 110_000, dist=None, seed: int = 0,
                    baseline: FpfhRansacConfig = FpfhRansacConfig()) -> tuple[list[np.ndarray], float]:
-    """(poses (N, 4, 4) per sample, seconds) of `method`; "rap" needs `model` and `dist`."""
+    """(poses (N, 4, 4) per sample, seconds) of `method`; "rap" needs `model` and `dist` (one process:
+    every sample is registered here)."""
     start = time.perf_counter()
     if method == "rap":
         from .validate import register_samples
