@@ -5,7 +5,11 @@ classical baseline?
     OMP_NUM_THREADS=2 python -m bench.convergence --model tiny --steps 300 --slices 6 --val-samples 12
 
 On two CPU cores shared with other jobs (load 6-8), `small` took about 25 s per step (20 steps of
-<= 2,000 tokens in 511 s) and `tiny` 2-7 s, so CPU runs there use `tiny`.
+<= 2,000 tokens in 511 s) and `tiny` 2-7 s, so CPU runs there use `tiny` (unloaded: tiny 0.42 s).
+Measured (2026-12-24, tiny, 900 steps, 12 held-back samples, 167 edges): the training loss fell from
+~1.0 to ~0.15, but held-back edge success stayed at 0-0.6 % (identity 19.2 %, FPFH + RANSAC 88.0 %)
+and the median RE rose from 38 to 81 deg after step 300: on 30 training samples the model fits its
+training set and does not generalize to sequence 01. It did not pass the baseline.
 
 1. Data: the synthetic LiDAR recording (`curate synth`, sequences 00 and 01) curated into scan
    samples with dense views (`output.store_dense`), made once under --work. The synthetic preset
