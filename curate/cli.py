@@ -77,8 +77,12 @@ def curate_parser() -> argparse.ArgumentParser:
                    help="frame times, one per scan and line (folder sources; optional: also taken from times.txt or "
                         "from scans named by their timestamps)")
     add_source_options(p)
-    p.add_argument("--descriptor", default=None, help="local descriptor: fpfh (default) | minispinnet")
-    p.add_argument("--descriptor-weights", default=None, help="weights file of a learned descriptor")
+    p.add_argument("--descriptor", default=None,
+                   help="local descriptor: minispinnet (default; RAP's 32-d, packaged 3DMatch weights, needs torch) | "
+                        "fpfh (33-d, quick runs)")
+    p.add_argument("--descriptor-weights", default=None,
+                   help="MiniSpinNet weights file (BUFFER / BUFFER-X / RAP .pth or .safetensors) instead of the "
+                        "packaged ones; 'random' for an untrained network")
     p.add_argument("--on-error", choices=["fail", "skip"], default="fail",
                    help="bad frames: stop with an error (default) or skip them and count them in the summary")
     p.add_argument("--keep-cache", action="store_true", help="keep the per-keyframe cache after a sequence is done")

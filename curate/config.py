@@ -25,11 +25,18 @@ PoseSource = Literal["auto", "tf", "topic", "file", "kiss-icp"]  # see curate.so
 TimeUnit = Literal["auto", "s", "ms", "us", "ns"]
 DeskewMode = Literal["auto", "on", "off"]
 Proposal = Literal["local", "uniform"]
+FramesRule = Literal["gaussian", "uniform"]  # how F_j (keyframes per submap view) is drawn
+DescriptorFrame = Literal["gravity", "view"]  # curate.stages.features.describe_view
+PatchConvention = Literal["rap", "buffer"]  # rap_model.features.minispinnet_geometry.neighbours_per_patch
 KINDS: tuple[str, ...] = get_args(Kind)
 SOURCE_NAMES: tuple[str, ...] = get_args(SourceName)
 UP_RULES: tuple[str, ...] = get_args(UpRule)
 POSE_SOURCES: tuple[str, ...] = get_args(PoseSource)
 TIME_UNITS: tuple[str, ...] = get_args(TimeUnit)
+# Keypoint bounds [k_min, k_max] per sample kind, from RAP's public code: its training-data feature script
+# (dataset_process/extract_sample_features.py: 300, 10000) for scans, its demo (demo.py: 200, 20000, the
+# bounds it uses on whole clouds) for the larger submaps. A preset row's k_min / k_max win.
+KEYPOINT_BOUNDS = {"scan": (300, 10000), "submap": (200, 20000)}
 # The keys of a preset's `recording:` mapping that are config defaults; the others document the dataset.
 PRESET_RECORDING_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_topic", "up", "max_depth", "depth_scale")
 
@@ -46,23 +53,35 @@ class KeyframeConfig:
 
 @dataclass
 class SearchConfig:
-    """Algorithm 2's parameters."""
+    """Algorithm 2's parameters, defaults as RAP's public code samples (dataset_process/utils/submap_utils.py,
+    dataset_utils.py); the preset rows set the paper's per-dataset values."""
 
-    beta: float = 0.5  # target samples per keyframe
-    t_max: int = 100  # attempts per target sample
+    beta: float = 0.1  # target samples per keyframe (presets: paper_samples / paper_clouds, see manifests/datasets.yaml)
+    t_max: int = 50  # attempts per number of views
+    # On t_max failures with N views, try N - 1, N - 2, ..., n_min views (t_max attempts each).
+    fallback: bool = True
     n_min: int = 2
     n_max: int = 8
     f_min: int = 1
     f_max: int = 1
-    d_max: float = 100.0  # metres between any two view centres
-    eps_overlap: float = 0.01  # voxel IoU for an edge of the overlap graph
-    v_overlap: float | None = None  # overlap voxel [m]; None means 4 * v_d
+    # F_j: "gaussian" = the reference's truncated Gaussian (mean f_min + f_mean * (f_max - f_min), std
+    # f_std * (f_max - f_min), rounded, redrawn until inside [f_min, f_max]); "uniform" = U{f_min, f_max}.
+    frames: FramesRule = "gaussian"
+    f_mean: float = 0.2
+    f_std: float = 0.35
+    d_min: float = 0.0  # metres between any two view centres, at least
+    d_max: float = 100.0  # metres between any two view centres, at most
+    eps_overlap: float = 0.01  # voxel IoU for an edge of the overlap graph, at least
+    eps_overlap_max: float = 0.8  # voxel IoU for an edge, at most (near-duplicate views make no edge)
+    v_overlap: float | None = None  # overlap voxel [m]; None means 8 * v_d (2 m at the outdoor v_d = 0.25 m)
+    # The IoU is computed on a seeded random subsample of at most this many points per keyframe; None: all.
+    overlap_points: int | None = 20000
     # "local" draws the views near the first one (Algorithm 2's checks unchanged); "uniform" is the
     # literal algorithm, which on a long sequence almost never places N views within d_max.
     proposal: Proposal = "local"
 
     def overlap_voxel(self, v_d: float) -> float:
-        return self.v_overlap if self.v_overlap is not None else 4.0 * v_d
+        return self.v_overlap if self.v_overlap is not None else 8.0 * v_d
 
 
 @dataclass
@@ -99,18 +118,32 @@ class RecordingConfig:
 
 @dataclass
 class DescriptorConfig:
-    name: str = "fpfh"
-    weights: str | None = None  # MiniSpinNet weights file
-    options: dict = field(default_factory=dict)
+    """The local descriptor, by default as RAP's feature extraction computes it: MiniSpinNet with the
+    packaged 3DMatch weights, 512-point patches ("rap" convention), cylinder axis along gravity."""
+
+    name: str = "minispinnet"  # minispinnet | fpfh (quick runs; not what the released models take)
+    weights: str | None = None  # MiniSpinNet weights file; None: the packaged ones; "random": untrained (ablations)
+    convention: PatchConvention = "rap"  # MiniSpinNet: 512 neighbours (RAP) or 511 + the keypoint (BUFFER)
+    # "gravity": the view is rotated by its pose's rotation before it is described (translation untouched),
+    # so the patches' cylinder axis is the world's up as in RAP's extraction; "view": its own frame.
+    frame: DescriptorFrame = "gravity"
+    options: dict = field(default_factory=dict)  # further keyword options of the descriptor (e.g. chunk_size)
 
     def build(self):
         from rap_model.features import build_descriptor
 
         options = dict(self.options)
-        if self.weights is not None:
-            options["weights"] = self.weights
+        if self.name == "minispinnet":
+            options.setdefault("convention", self.convention)
+            if self.weights is not None:
+                options["weights"] = None if self.weights == "random" else self.weights
+        elif self.weights is not None:
+            raise CurationError(f"descriptor {self.name} takes no weights (--descriptor-weights {self.weights})")
         try:
             return build_descriptor(self.name, **options)
+        except ImportError as e:  # torch / safetensors are the [model] extra
+            raise CurationError(f"descriptor {self.name} needs {e.name or 'torch'} (pip install 'rap-train[model]'), "
+                                f"or pass --descriptor fpfh") from None
         except (ValueError, OSError, KeyError, RuntimeError) as e:  # a missing, unreadable or mismatching weights file
             detail = (str(e).splitlines() or [type(e).__name__])[0]
             raise CurationError(f"descriptor {self.name}" + (f" (--descriptor-weights {self.weights})" if self.weights
@@ -176,11 +209,16 @@ def preset_overrides(dataset: str, kind: str) -> dict:
         have = [k for k in KINDS if k in entry]
         raise CurationError(f"dataset {dataset!r} has no {kind!r} preset (has: {', '.join(have)})")
     row = entry[kind]
-    search = {k: row[k] for k in ("n_max", "f_max", "eps_overlap") if row.get(k) is not None}
+    search = {k: row[k] for k in ("n_max", "f_max", "eps_overlap", "eps_overlap_max", "d_min", "v_overlap") if row.get(k) is not None}
     search["d_max"] = math.inf if row.get("d_max") is None else row["d_max"]
+    beta = preset_beta(row)
+    if beta is not None:
+        search["beta"] = beta
     features = {"voxel_size": row["v_d"]}
-    if row.get("alpha_s") is not None:
-        features["alpha_s"] = row["alpha_s"]
+    features["k_min"], features["k_max"] = KEYPOINT_BOUNDS[kind]
+    for key in ("alpha_s", "k_min", "k_max"):
+        if row.get(key) is not None:
+            features[key] = row[key]
     out: dict[str, Any] = {"dataset": dataset, "kind": kind, "search": search, "features": features}
     split = {k: entry[k] for k in ("validation", "validation_fraction") if k in entry}
     if split:
@@ -193,6 +231,18 @@ def preset_overrides(dataset: str, kind: str) -> dict:
     if recording:
         out["recording"] = recording
     return out
+
+
+def preset_beta(row: dict) -> float | None:
+    """beta of a preset row: its own `beta`, else paper_samples / paper_clouds. The paper's #Clouds is the
+    number of keyframes a dataset's samples were drawn from (KITTI submaps: 16,453, about all frames of
+    sequences 00-07), so with beta = #Samples / #Clouds Algorithm 2 aims for the table's #Samples
+    (beta * M targets for M keyframes). None (the default, RAP's 0.1) where the row has neither."""
+    if row.get("beta") is not None:
+        return float(row["beta"])
+    if row.get("paper_samples") and row.get("paper_clouds"):
+        return round(row["paper_samples"] / row["paper_clouds"], 4)
+    return None
 
 
 def parse_assignments(items: list[str]) -> dict:
@@ -239,8 +289,13 @@ def validate(c: CurateConfig) -> None:
         (1 <= s.f_min <= s.f_max, f"search.f_min ({s.f_min}) must be in [1, f_max ({s.f_max})]"),
         (s.beta > 0, "search.beta must be positive"),
         (s.t_max >= 1, "search.t_max must be at least 1"),
-        (0.0 <= s.eps_overlap <= 1.0, "search.eps_overlap must be in [0, 1]"),
+        (0.0 <= s.eps_overlap <= s.eps_overlap_max <= 1.0,
+         f"search.eps_overlap ({s.eps_overlap}) and eps_overlap_max ({s.eps_overlap_max}) must satisfy 0 <= eps_overlap <= eps_overlap_max <= 1"),
         (s.d_max > 0, "search.d_max must be positive"),
+        (0.0 <= s.d_min <= s.d_max, f"search.d_min ({s.d_min}) must be in [0, d_max ({s.d_max})]"),
+        (s.v_overlap is None or s.v_overlap > 0, "search.v_overlap must be positive"),
+        (s.overlap_points is None or s.overlap_points >= 1, "search.overlap_points must be at least 1 (or null: all points)"),
+        (0.0 <= s.f_mean <= 1.0 and s.f_std > 0, "search.f_mean must be in [0, 1] and search.f_std positive"),
         (c.features.voxel_size > 0, "features.voxel_size must be positive"),
         (c.recording.min_points >= 1, "recording.min_points must be at least 1"),
         (c.recording.max_coordinate > 0, "recording.max_coordinate must be positive"),

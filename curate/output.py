@@ -139,5 +139,7 @@ class OutputFolder:
     def keyframe_store(self, dataset: str, sequence: str, config: CurateConfig) -> Path:
         """The per-keyframe products' folder; it depends only on what changes them, so kinds share it."""
         parts = json.dumps([config.deskew.__dict__, config.features.voxel_size,
-                            config.search.overlap_voxel(config.features.voxel_size)], sort_keys=True)
+                            config.search.overlap_voxel(config.features.voxel_size)]
+                           + ([] if config.search.overlap_points is None else [config.search.overlap_points]),
+                           sort_keys=True)
         return self.cache / f"{dataset}-{safe_name(sequence)}-{zlib.crc32(parts.encode()):08x}"

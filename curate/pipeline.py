@@ -45,7 +45,7 @@ from .errors import CurationError
 from .output import OutputFolder, safe_name, shard_prefix
 from .pool import TaskPool
 from .sources import PrepareContext, SourceSpec, source_type
-from .stages.features import descriptor_for
+from .stages.features import descriptor_for, descriptor_identity
 from .stages.keyframe_store import KeyframeStore
 from .stages.keyframes import select_keyframes
 from .stages.overlap import union_keys
@@ -293,10 +293,10 @@ class CurationPipeline:
                 "deskew": config.deskew.mode,
                 "source_deskewed": bool(source.deskewed),
             },
-            "descriptor": {**descriptor_for(config.descriptor).identity(), "radius": config.features.patch_radius},
+            "descriptor": descriptor_identity(config),
             "source": source.describe(),
         }
-        # Everything that makes two descriptors incomparable (weights hash, convention, patch radius),
+        # Everything that makes two descriptors incomparable (weights hash, conventions, patch radius),
         # as one manifest column, so that training can refuse to mix them.
         meta["descriptor_id"] = hashlib.sha256(
             json.dumps(meta["descriptor"], sort_keys=True, default=str).encode()).hexdigest()[:16]

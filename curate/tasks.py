@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rap_model.seeding import int_seed
+from rap_model.seeding import int_seed, rng
 
 from .archive import encode_sample, sample_row
 from .config import KINDS, CurateConfig
@@ -26,7 +26,7 @@ from .sources import SourceSpec
 from .stages.deskew import deskew_frame, wants_deskew
 from .stages.features import describe_view
 from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
-from .stages.overlap import voxel_keys
+from .stages.overlap import overlap_subsample, voxel_keys
 from .stages.views import accumulate_view
 from .timing import StageTimer
 
@@ -108,11 +108,14 @@ def prepare_keyframe(task: KeyframeTask) -> KeyframeResult:
                 raise FrameError(f"{task.spec.sequence}/{task.frame}: no points left after deskewing and voxelization",
                                  task.spec.sequence, task.frame)
             world = points.astype(np.float64) @ frame.pose[:3, :3].T + frame.pose[:3, 3]
-            keys = voxel_keys(world, config.search.overlap_voxel(config.features.voxel_size))
+            sampled = overlap_subsample(world, config.search.overlap_points,
+                                        rng(config.seed, task.spec.dataset, task.spec.sequence, task.frame, "overlap"))
+            keys = voxel_keys(sampled, config.search.overlap_voxel(config.features.voxel_size))
         store.put_frame(KeyframeRecord(task.frame, frame.pose, points, keys, world.mean(axis=0)))
         if task.scan_features:
             with timer("descriptors"):
-                view = describe_view(points, config, view_seed(config, task.spec.dataset, task.spec.sequence, task.frame))
+                view = describe_view(points, config, view_seed(config, task.spec.dataset, task.spec.sequence, task.frame),
+                                     frame.pose)
                 store.put_scan_features(task.frame, ScanFeatures(view.keypoints, view.features))
     except FrameError as e:
         message = str(e) if e.sequence is not None else f"sequence {task.spec.sequence}: {e}"
@@ -162,7 +165,7 @@ def build_sample(task: SampleTask) -> SampleResult:
                 pose = records[len(frames) // 2].pose
             with timer("descriptors"):
                 seed = view_seed(config, meta_base["dataset"], meta_base["sequence"], task.index, view_index)
-                view = describe_view(view_points, config, seed)
+                view = describe_view(view_points, config, seed, pose)
             view_keypoints, view_features = view.keypoints, view.features
         poses.append(pose)
         keypoints.append(view_keypoints)

@@ -1,10 +1,17 @@
 # The paper's table of training datasets (supplement, "Summary of the training datasets with parameter
 # settings for data curation"), as data. One entry per dataset, one row per sample kind:
-#   n_max, f_max      sampling parameters (N ~ U{n_min, n_max} views, F ~ U{f_min, f_max} keyframes per view)
+#   n_max, f_max      sampling parameters (N ~ U{n_min, n_max} views, F in [f_min, f_max] keyframes per view)
 #   d_max             metres between any two view centres
 #   eps_overlap       minimum voxel-IoU for an edge of the overlap graph
 #   alpha_s, v_d      keypoint density and downsampling voxel [m]
-# n_min = 2 and f_min = 1 for every dataset (paper). Numbers of scenes/samples are the paper's, for reference.
+# n_min = 2 and f_min = 1 for every dataset (paper). Optional row keys beyond the paper's table (RAP's public code):
+#   d_min             metres between any two view centres, at least (outdoor submaps: 10, RAP's submap generation)
+#   eps_overlap_max   maximum voxel-IoU for an edge (default 0.8)
+#   v_overlap         overlap voxel [m] (default 8 v_d: 2 m at v_d = 0.25, RAP's outdoor value)
+#   k_min, k_max      keypoint bounds (default per kind: scan 300-10000, submap 200-20000)
+#   beta              target samples per keyframe; default paper_samples / paper_clouds (the paper's #Samples over
+#                     its #Clouds, the keyframes they were drawn from), else 0.1 (RAP's)
+# paper_samples and paper_clouds are the paper's #Samples and #Clouds.
 # `validation` lists the sequences kept out of training (the paper's rule: those used by test benchmarks);
 # datasets without one keep `validation_fraction` of their samples for in-sequence validation.
 #
@@ -34,12 +41,12 @@ kitti:
   deskewed: true          # KITTI odometry scans are motion-compensated already
   validation: ["08", "09", "10"]
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1226, paper_clouds: 2852}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 3810, paper_clouds: 16453}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 3810, paper_clouds: 16453}
 kitti360:
   scenario: "Germany; urban"
   sensor: Velodyne-64
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 3002, paper_clouds: 6223}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 7530, paper_clouds: 21255}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 7530, paper_clouds: 21255}
   recording:
     distributed_as: "per-frame Velodyne scans data_3d_raw/<drive>/velodyne_points/data/NNNNNNNNNN.bin (float32 x y z reflectance, raw: not motion-compensated) + data_poses/<drive>/poses.txt + calibration/"
     # Conversion: a LiDAR pose is poses.txt's pose @ TrVeloToPose, TrVeloToPose = calib_cam_to_pose.txt's
@@ -52,7 +59,7 @@ apollo:
   scenario: "USA; urban & highway"
   sensor: Velodyne-64
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 3343, paper_clouds: 7874}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 6660, paper_clouds: 25036}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 6660, paper_clouds: 25036}
   recording:
     # The paper cites huang2018cvprws (the ApolloScape paper), but its row (USA; urban & highway; Velodyne-64)
     # is the Apollo-SouthBay LiDAR localization set (routes such as HighWay237 and SunnyvaleBigLoop, L3-Net),
@@ -66,7 +73,7 @@ mulran:
   scenario: "South Korea; urban & campus"
   sensor: Ouster-64
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.02,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 898, paper_clouds: 1900}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1388, paper_clouds: 4477}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1388, paper_clouds: 4477}
   recording:
     distributed_as: "per-scan Ouster/<timestamp>.bin (float32 x y z intensity, the KITTI .bin layout, no per-point time) + global_pose.csv per sequence"
     # Conversion: pick the pose nearest each scan stamp (there are more poses than scans), apply the
@@ -79,7 +86,7 @@ oxford_spires:
   scenario: "UK; campus"
   sensor: Hesai-64
   scan:   {n_max: 10, f_max: 1,   d_max: 60.0,  eps_overlap: 0.02,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1356, paper_clouds: 5781}
-  submap: {n_max: 10, f_max: 200, d_max: 150.0, eps_overlap: 0.01,  alpha_s: 0.1,  v_d: 0.25, paper_samples: 541, paper_clouds: 2763}
+  submap: {n_max: 10, f_max: 200, d_max: 150.0, d_min: 10.0, eps_overlap: 0.01,  alpha_s: 0.1,  v_d: 0.25, paper_samples: 541, paper_clouds: 2763}
   recording:
     distributed_as: "per sequence a ROS1 bag (raw/rosbag/*.bag) and a ROS2 sqlite3 bag (raw/ros2bag/), the same clouds as PCD (raw/lidar-clouds/) and motion-undistorted PCD (processed/vilens-slam/undist-clouds/)"
     source: rosbag
@@ -92,7 +99,7 @@ vbr:
   scenario: "Italy; urban & campus"
   sensor: Ouster-64
   scan:   {n_max: 8,  f_max: 1,   d_max: 80.0,  eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 3371, paper_clouds: 8647}
-  submap: {n_max: 10, f_max: 500, d_max: 300.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1906, paper_clouds: 8511}
+  submap: {n_max: 10, f_max: 500, d_max: 300.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1906, paper_clouds: 8511}
   recording:
     distributed_as: "ROS1 bags, each sequence split into <seq>_00.bag, <seq>_01.bag, ... + <seq>_gt.txt + vbr_calib.yaml (vbr-devkit downloads them)"
     source: rosbag
@@ -105,7 +112,7 @@ urbannav:
   scenario: "China; urban"
   sensor: Velodyne-32
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1912, paper_clouds: 4228}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 979, paper_clouds: 3540}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 979, paper_clouds: 3540}
   recording:
     distributed_as: "one ROS1 bag per sequence (e.g. UrbanNav-HK_TST-20210517_sensors.bag): HDL-32E clouds, slant LiDARs, stereo camera, IMU, SPAN-CPT solution; ground truth also as a text file"
     source: rosbag
@@ -119,7 +126,7 @@ helipr:
   scenario: "South Korea; urban"
   sensor: "Ouster-128, Avia, Aeva"
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1808, paper_clouds: 3691}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 3624, paper_clouds: 10882}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 3624, paper_clouds: 10882}
   recording:
     distributed_as: "per-sensor folders of per-scan binary files LiDAR/<Ouster|Aeva|Avia|Velodyne>/<stamp>.bin (packed records: Ouster x y z intensity float32, t uint32, 3 uint16; Avia x y z float32, 3 uint8, time uint32; Aeva 5 float32, time int32, uint8, intensity float32, early files without intensity) + LiDAR_GT/"
     # Conversion: unpack the records (struct layouts in kiss-icp's helipr.py) to .npy with x, y, z and the
@@ -132,7 +139,7 @@ boreas:
   sensor: Velodyne-128
   validation_fraction: 0.1
   scan:   {n_max: 5,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1131, paper_clouds: 2311}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1429, paper_clouds: 3613}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1429, paper_clouds: 3613}
   recording:
     distributed_as: "per sequence (AWS S3 bucket s3://boreas) lidar/<timestamp>.bin: float32 x y z intensity laser-id time (6 values per point; file name = UTC microseconds at the middle of the sweep) + applanix/lidar_poses.csv + calib/"
     # Conversion: write x y z and the per-point time (pyboreas' load_lidar adds the file's time to it) as .npy,
@@ -143,7 +150,7 @@ wildplace:
   scenario: "Australia; forest"
   sensor: Velodyne-16
   validation_fraction: 0.1
-  submap: {n_max: 5,  f_max: 600, d_max: 300.0, eps_overlap: 0.01,  alpha_s: 0.1,  v_d: 0.25, paper_samples: 1167, paper_clouds: 2613}
+  submap: {n_max: 5,  f_max: 600, d_max: 300.0, d_min: 10.0, eps_overlap: 0.01,  alpha_s: 0.1,  v_d: 0.25, paper_samples: 1167, paper_clouds: 2613}
   recording:
     distributed_as: "per sequence (Venman/V-0N, Karawatha/K-0N; CSIRO Data Access Portal) undistorted LiDAR submaps as PCD named <timestamp>.pcd (Clouds/, Clouds_downsampled/) + poses_aligned.csv and poses.csv"
     # Conversion: the CSV has a header row; write its timestamp x y z qx qy qz qw columns as a header-less TUM
@@ -165,7 +172,7 @@ nuscenes:
 kitti_carla:
   scenario: "Synthetic; urban"
   sensor: Simulated-64
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1733, paper_clouds: 7729}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1733, paper_clouds: 7729}
   recording:
     distributed_as: "per sequence (Town01..Town07) generated/frames/frame_NNNN.ply, one per 10 Hz sweep: binary PLY, x y z cos_angle_lidar_surface timestamp float32 + instance semantic uint32 per point, each packet's points in the LiDAR frame at the packet's time (not motion-compensated) + generated/full_poses_lidar.txt"
     # Conversion: only the poses. The PLY sweeps and their per-point `timestamp` are read as they are by
@@ -229,11 +236,12 @@ nss:
 modelnet40:
   scenario: "Synthetic; CAD"
   sensor: "-"
-  # The paper gives no spatial or overlap thresholds for object-centric pairs ("-"): no limit.
+  # The paper gives no spatial or overlap thresholds for object-centric pairs ("-"): no limit (nor an upper
+  # overlap bound: two views of one object may overlap by more than the outdoor 0.8).
   # Every object is one sample of its two partial views (curate.sources.modelnet): keyframe thresholds 0
   # (both views are keyframes) and n_min = n_max = 2. The official test split gives split "val".
   keyframes: {min_distance: 0.0, min_rotation_deg: 0.0}
-  scan:   {n_max: 2,  f_max: 1,   d_max: null,  eps_overlap: 0.0,   alpha_s: null, v_d: 0.01, paper_samples: 24616, paper_clouds: 49232}
+  scan:   {n_max: 2,  f_max: 1,   d_max: null,  eps_overlap: 0.0,   eps_overlap_max: 1.0, alpha_s: null, v_d: 0.01, paper_samples: 24616, paper_clouds: 49232}
   recording:
     distributed_as: "ModelNet40: CLASS/train|test/NAME.off triangle meshes (12,311 objects, 40 classes), unnormalised"
     source: modelnet
@@ -244,8 +252,9 @@ synthetic:
   scenario: "Procedural outdoor scene"
   sensor: Simulated spinning LiDAR
   validation: ["01"]
-  scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25}
-  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25}
+  # beta 0.5: the embedded recordings are short (tens of frames), so several samples per sequence.
+  scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, beta: 0.5}
+  submap: {n_max: 10, f_max: 600, d_max: 400.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, beta: 0.5}
 # Generic depth-camera recordings (`curate --dataset rgbd --source tum | 3dmatch-rgbd | redwood | scannet`): 3DMatch's
 # scan and submap rows, indoor keyframe thresholds, in-sequence validation.
 rgbd:

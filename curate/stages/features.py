@@ -20,8 +20,24 @@ def descriptor_for(config: DescriptorConfig):
     return _BUILT[key]
 
 
-def describe_view(points: np.ndarray, config: CurateConfig, seed: int):
-    """rap_model.features.ViewFeatures (keypoints, features) of a voxelized view in its own frame."""
+def descriptor_identity(config: CurateConfig) -> dict:
+    """What a sample records of how its descriptors were made: the descriptor's own identity (name,
+    dim, weights, patch convention) and the extraction convention (patch radius, the cloud the
+    patches are cut from, the frame the view is described in). Any difference makes two samples'
+    descriptors incomparable."""
+    return {
+        **descriptor_for(config.descriptor).identity(),
+        "radius": config.features.patch_radius,
+        "patch_context": config.features.patch_context,
+        "frame": config.descriptor.frame,
+    }
+
+
+def describe_view(points: np.ndarray, config: CurateConfig, seed: int, pose: np.ndarray):
+    """rap_model.features.ViewFeatures (keypoints, features) of a view; points and keypoints in the view's
+    frame, whose world-from-view is `pose`. With descriptor.frame "gravity" the view is sampled and
+    described rotated by the pose's rotation (z = the world's up), as RAP's extraction describes it."""
     from rap_model.features import extract_view_features
 
-    return extract_view_features(points, config.features, descriptor_for(config.descriptor), seed=seed)
+    rotation = np.asarray(pose, dtype=np.float64)[:3, :3] if config.descriptor.frame == "gravity" else None
+    return extract_view_features(points, config.features, descriptor_for(config.descriptor), seed=seed, rotation=rotation)

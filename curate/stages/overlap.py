@@ -81,10 +81,20 @@ def overlap_matrix(keys_list: Sequence[np.ndarray]) -> np.ndarray:
     return matrix
 
 
-def is_connected(matrix: np.ndarray, eps: float) -> bool:
-    """Whether the graph with an edge (a, b) wherever matrix[a, b] >= eps is connected."""
+def is_connected(matrix: np.ndarray, eps: float, eps_max: float = 1.0) -> bool:
+    """Whether the graph with an edge (a, b) wherever eps <= matrix[a, b] <= eps_max is connected.
+    An upper bound below 1 leaves out near-duplicate pairs (RAP's 0.8); the diagonal does not matter."""
     matrix = np.asarray(matrix, dtype=np.float64)
     if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1] or matrix.shape[0] == 0:
         raise ValueError(f"overlap: need a non-empty square overlap matrix, got shape {matrix.shape}")
-    n_components, _ = connected_components(matrix >= eps, directed=False)
+    n_components, _ = connected_components((matrix >= eps) & (matrix <= eps_max), directed=False)
     return n_components == 1
+
+
+def overlap_subsample(points: np.ndarray, max_points: int | None, rng: np.random.Generator) -> np.ndarray:
+    """At most max_points of `points` drawn without replacement (all of them for None or a smaller
+    cloud): RAP computes the IoU on <= 20k random points per cloud, which drops sparse voxels."""
+    points = np.asarray(points)
+    if max_points is None or len(points) <= max_points:
+        return points
+    return points[np.sort(rng.choice(len(points), size=max_points, replace=False))]

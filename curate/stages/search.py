@@ -1,8 +1,10 @@
-"""Sample search over keyframe intervals (the paper's Algorithm 2).
+"""Sample search over keyframe intervals (the paper's Algorithm 2, as RAP's public code samples it).
 
-For each of the beta * M target samples, up to t_max attempts: draw N ~ U{n_min, n_max} views with
-F_j ~ U{f_min, f_max} keyframes each, as disjoint intervals of the keyframe list; accept when every
-pair of view centres is within d_max and the voxel-IoU graph is connected at eps_overlap.
+For each of the beta * M target samples: draw N ~ U{n_min, n_max} views, then up to t_max attempts of
+N views with F_j keyframes each (F_j from a truncated Gaussian biased towards f_min, or U{f_min, f_max}),
+as disjoint intervals of the keyframe list; with `fallback`, t_max attempts more with N - 1 views, and
+so on down to n_min. An attempt is accepted when every pair of view centres is in [d_min, d_max] apart
+and the graph with an edge wherever the voxel IoU is in [eps_overlap, eps_overlap_max] is connected.
 
 Two proposals place the intervals; both are checked by exactly the conditions above:
 - "uniform" (the literal algorithm): uniform over all placements of disjoint intervals. On a long
@@ -71,6 +73,7 @@ def search_samples(
     keyframe_positions: (M, 3) world positions of the keyframes' sensors, needed by "local".
     target: samples to aim for; default target_count(M, cfg).
     N is drawn from U{n_min, min(n_max, M // f_min)}: more views than that can never be disjoint.
+    A sample's `attempts` counts its attempts over all the numbers of views it tried.
     Deterministic for a given rng state (and a deterministic geometry).
     """
     if proposal not in PROPOSALS:
@@ -99,22 +102,55 @@ def search_samples(
     accepted: set[tuple[tuple[int, int], ...]] = set()
     attempts = 0
     for _ in range(targets):
-        for attempt in range(1, cfg.t_max + 1):
-            attempts += 1
-            outcome = _attempt(n_keyframes, n_high, geometry, cfg, rng, keyframe_positions, proposal, accepted)
-            if isinstance(outcome, str):
+        tries = 0
+        for n_views in _view_counts(n_high, cfg, rng):
+            outcome = None
+            for _ in range(cfg.t_max):
+                attempts += 1
+                tries += 1
+                outcome = _attempt(n_keyframes, n_views, geometry, cfg, rng, keyframe_positions, proposal, accepted)
+                if not isinstance(outcome, str):
+                    break
                 rejections[outcome] = rejections.get(outcome, 0) + 1
-                continue
-            intervals, overlap = outcome
-            accepted.add(tuple(intervals))
-            samples.append(SampleSpec(intervals=intervals, overlap=overlap, attempts=attempt))
-            break
+            if outcome is not None and not isinstance(outcome, str):
+                intervals, overlap = outcome
+                accepted.add(tuple(intervals))
+                samples.append(SampleSpec(intervals=intervals, overlap=overlap, attempts=tries))
+                break
     return SearchResult(samples=samples, attempts=attempts, rejections=rejections, targets=targets)
+
+
+def _view_counts(n_high: int, cfg: SearchConfig, rng: np.random.Generator) -> list[int | None]:
+    """The numbers of views a target sample tries, in order: N ~ U{n_min, n_high}, then (fallback)
+    N - 1, ..., n_min. [None] where no N fits (each attempt is then rejected as not_enough_keyframes)."""
+    if n_high < cfg.n_min:
+        return [None]
+    first = int(rng.integers(cfg.n_min, n_high + 1))
+    return list(range(first, cfg.n_min - 1, -1)) if cfg.fallback else [first]
+
+
+def draw_frames(cfg: SearchConfig, rng: np.random.Generator, n_views: int) -> np.ndarray:
+    """F_j for n_views views. The truncated Gaussian is the reference's: draws of N(mean, std) rounded to
+    the nearest integer until one lies in [f_min, f_max], uniform after 100 misses."""
+    if cfg.frames == "uniform" or cfg.f_min == cfg.f_max:
+        return rng.integers(cfg.f_min, cfg.f_max + 1, size=n_views)
+    span = cfg.f_max - cfg.f_min
+    mean, std = cfg.f_min + cfg.f_mean * span, cfg.f_std * span
+    lengths = np.empty(n_views, dtype=np.int64)
+    for j in range(n_views):
+        for _ in range(100):
+            value = int(np.rint(rng.normal(mean, std)))
+            if cfg.f_min <= value <= cfg.f_max:
+                break
+        else:
+            value = int(rng.integers(cfg.f_min, cfg.f_max + 1))
+        lengths[j] = value
+    return lengths
 
 
 def _attempt(
     n_keyframes: int,
-    n_high: int,
+    n_views: int | None,
     geometry: Callable[[int, int], ViewGeometry],
     cfg: SearchConfig,
     rng: np.random.Generator,
@@ -122,11 +158,10 @@ def _attempt(
     proposal: str,
     accepted: set,
 ) -> tuple[list[tuple[int, int]], np.ndarray] | str:
-    """One attempt: the accepted (intervals, overlap matrix) or the reason it was rejected."""
-    if n_high < cfg.n_min:
+    """One attempt with n_views views: the accepted (intervals, overlap matrix) or the reason it was rejected."""
+    if n_views is None:
         return "not_enough_keyframes"
-    n_views = int(rng.integers(cfg.n_min, n_high + 1))
-    lengths = rng.integers(cfg.f_min, cfg.f_max + 1, size=n_views)
+    lengths = draw_frames(cfg, rng, n_views)
     if proposal == "uniform":
         intervals = _place_uniform(n_keyframes, lengths, rng)
     else:
@@ -137,16 +172,19 @@ def _attempt(
     if tuple(intervals) in accepted:
         return "duplicate"
 
-    # View by view, so that a centre too far from an earlier one spares the later views' geometry.
+    # View by view, so that a centre too far from (or too near to) an earlier one spares the later views' geometry.
     views: list[ViewGeometry] = []
     for start, length in intervals:
         view = geometry(start, length)
         centre = np.asarray(view.centre, dtype=np.float64)
-        if any(np.linalg.norm(centre - np.asarray(v.centre, dtype=np.float64)) > cfg.d_max for v in views):
+        distances = [np.linalg.norm(centre - np.asarray(v.centre, dtype=np.float64)) for v in views]
+        if any(d > cfg.d_max for d in distances):
             return "centre_distance"
+        if any(d < cfg.d_min for d in distances):
+            return "centres_too_close"
         views.append(view)
     overlap = overlap_matrix([view.keys for view in views])
-    if not is_connected(overlap, cfg.eps_overlap):
+    if not is_connected(overlap, cfg.eps_overlap, cfg.eps_overlap_max):
         return "disconnected"
     return intervals, overlap
 

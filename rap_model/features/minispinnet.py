@@ -33,6 +33,11 @@ from .minispinnet_geometry import (
 WEIGHTS_PREFIX = "Desc."
 # The patch-centre convention the released weights were trained with (BUFFER's).
 TRAINED_CONVENTION = "buffer"
+# The weights shipped with the package: the 58 `Desc.*` tensors of BUFFER's 3DMatch-trained model
+# (buffer_3dmatch_desc.pth, MIT licence in LICENSE-BUFFER beside them), as safetensors. The paper's
+# descriptor, so that curation writes what the released RAP models were trained on with no download.
+PACKAGED = "packaged"
+PACKAGED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "minispinnet_3dmatch.safetensors"
 
 
 def _circular_azimuth_pad(x: torch.Tensor) -> torch.Tensor:
@@ -122,11 +127,17 @@ class MiniSpinNet(nn.Module):
 
 def load_minispinnet_weights(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], str]:
     """(state dict with the reference's 58 names, sha256 of the file) from a bare MiniSpinNet state
-    dict or a whole BUFFER / BUFFER-X / RAP model (keys prefixed `Desc.`). Keys are not checked here."""
+    dict or a whole BUFFER / BUFFER-X / RAP model (keys prefixed `Desc.`), saved by torch or as
+    safetensors (by the `.safetensors` suffix). Keys are not checked here."""
     path = Path(path)
     try:
         data = path.read_bytes()
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load as load_safetensors
+
+            state = load_safetensors(data)
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types for a corrupt or foreign file
         raise ValueError(f"{path}: cannot read MiniSpinNet weights ({type(err).__name__}: {err})".splitlines()[0]) from err
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
@@ -173,8 +184,9 @@ def _ieee_fp32(device: torch.device):
 class MiniSpinNetDescriptor:
     """The `Descriptor` interface over MiniSpinNet.
 
-    weights: a weights file (bare 58-key state dict or a whole model with `Desc.` keys), or None for
-        a randomly initialised network (seeded by `init_seed`; for ablations only).
+    weights: "packaged" (the default: BUFFER's 3DMatch weights shipped with the package), a weights
+        file (bare 58-key state dict or a whole model with `Desc.` keys), or None for a randomly
+        initialised network (seeded by `init_seed`; for ablations only).
     convention: patch-centre convention, "buffer" (511 neighbours + the keypoint as centre) or "rap"
         (512 neighbours, the centre is the last one when the ball is full); None = the convention
         the released weights were trained with ("buffer").
@@ -190,7 +202,7 @@ class MiniSpinNetDescriptor:
 
     def __init__(
         self,
-        weights: str | os.PathLike | None = None,
+        weights: str | os.PathLike | None = PACKAGED,
         convention: str | None = None,
         device: str | torch.device | None = None,
         chunk_size: int = 256,
@@ -208,12 +220,16 @@ class MiniSpinNetDescriptor:
         self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
         self.init_seed = int(init_seed)
 
+        self.packaged = False
         if weights is None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.init_seed)
                 net = MiniSpinNet()
             self.weights_sha256 = "random"
         else:
+            self.packaged = weights == PACKAGED
+            if self.packaged:
+                weights = PACKAGED_WEIGHTS
             net = MiniSpinNet()
             state, self.weights_sha256 = load_minispinnet_weights(weights)
             _load_strict(net, state, weights)
@@ -226,10 +242,13 @@ class MiniSpinNetDescriptor:
             "dim": self.dim,
             "weights_sha256": self.weights_sha256,
             "convention": self.convention,
+            "patch_neighbours": neighbours_per_patch(self.convention),
             "align": self.align,
         }
         if self.weights_sha256 == "random":
             identity["init_seed"] = self.init_seed
+        if self.packaged:
+            identity["weights"] = f"{PACKAGED}:{PACKAGED_WEIGHTS.stem}"
         return identity
 
     def compute(self, points: np.ndarray, keypoints: np.ndarray, radius: float, seed: int = 0) -> np.ndarray:

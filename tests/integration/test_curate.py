@@ -22,8 +22,8 @@ from curate.sources import open_source
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
 
-# Small, fast settings: coarser voxels keep FPFH cheap; the logic under test is the same.
-FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress"]
+# Small, fast settings: coarser voxels and FPFH keep it cheap; the logic under test is the same.
+FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--descriptor", "fpfh"]
 SMALL_LIDAR = LidarModel(beams=32, columns=900)
 
 
@@ -64,7 +64,7 @@ def test_kitti_scan_samples_have_ground_truth_poses_and_register(kitti_dataset, 
     out = tmp_path / "out"
     assert curate("--dataset", "kitti", "--root", kitti_dataset, "--out", out, "--workers", 1,
                   "--set", "keyframes.min_distance=0.5", "--set", "search.beta=1", "--set", "output.store_dense=true",
-                  "--no-progress") == 0
+                  "--descriptor", "fpfh", "--no-progress") == 0
     source = open_source("kitti", kitti_dataset, "00")
     samples, shards, run_info = read_manifest(out)
     assert len(samples) >= 3 and set(samples["split"]) == {"train"} and set(samples["kind"]) == {"scan"}
@@ -94,6 +94,34 @@ def test_kitti_scan_samples_have_ground_truth_poses_and_register(kitti_dataset, 
     assert streamed == list(samples["key"])
     assert (out / "report" / "views.png").stat().st_size > 0
     assert run_info["config"]["scan"]["search"]["eps_overlap"] == 0.01  # the paper's KITTI scan row
+
+
+def test_kitti_default_descriptor_is_rap_minispinnet(kitti_dataset, tmp_path):
+    """No descriptor flags: 32-d unit-norm MiniSpinNet with the packaged weights in RAP's extraction convention,
+    and per view K = floor(alpha_s V(4 v_d)) keypoints, clipped to the scan bounds [300, 10000]."""
+    from rap_model.features.keypoints import occupied_voxels, remove_outliers, voxel_downsample
+
+    out = tmp_path / "out"
+    assert curate("--dataset", "kitti", "--root", kitti_dataset, "--out", out, "--workers", 1,
+                  "--set", "search.n_max=2", "--set", "output.store_dense=true", "--no-progress") == 0
+    samples, _, _ = read_manifest(out)
+    assert len(samples) >= 1 and set(samples["descriptor"]) == {"minispinnet"} and set(samples["descriptor_dim"]) == {32}
+    with SampleReader(out) as reader:
+        for key in reader.keys:
+            sample = reader.open(key)
+            identity = sample.meta["descriptor"]
+            assert {k: identity[k] for k in ("name", "dim", "weights", "convention", "patch_neighbours", "align",
+                                             "radius", "patch_context", "frame")} == {
+                "name": "minispinnet", "dim": 32, "weights": "packaged:minispinnet_3dmatch", "convention": "rap",
+                "patch_neighbours": 512, "align": "z", "radius": 5.0, "patch_context": "unfiltered", "frame": "gravity"}
+            assert sample.features.shape == (sample.n_tokens, 32)
+            np.testing.assert_allclose(np.linalg.norm(sample.features, axis=1), 1.0, atol=1e-5)
+            assert sample.meta["params"]["v_c"] == 1.0 and (sample.meta["params"]["k_min"], sample.meta["params"]["k_max"]) == (300, 10000)
+            for view, size in zip(sample.views(), sample.view_sizes):
+                # The view as describe_view samples it: rotated by its pose (z up), voxelized, outliers removed.
+                level = voxel_downsample(view.dense.astype(np.float64) @ view.pose[:3, :3].T, 0.25)
+                kept = remove_outliers(level, 20, 2.5)
+                assert size == min(max(int(0.2 * occupied_voxels(kept, 1.0)), 300), 10000, len(kept)), key
 
 
 # --- synthetic recordings -----------------------------------------------------------------------

@@ -15,7 +15,8 @@ from curate.cli import main
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
 
-FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1"]
+FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1",
+        "--descriptor", "fpfh"]
 
 
 @pytest.fixture

@@ -22,7 +22,7 @@ from curate.synth.lidar import LidarModel
 
 LIDAR = LidarModel(beams=32, columns=600)
 FRAMES = 10
-SMALL = ["--set", "search.n_max=3", "--set", "search.beta=0.5", "--no-progress", "--workers", "1"]
+SMALL = ["--set", "search.n_max=3", "--set", "search.beta=0.5", "--no-progress", "--workers", "1", "--descriptor", "fpfh"]
 ODOMETRY = {"max_range": 100.0, "min_range": 0.0, "threads": 1}
 
 

@@ -37,7 +37,7 @@ def test_curate_a_folder_of_pcd_scans(kitti_as_pcd_folder, tmp_path):
     scans, poses_file, truth = kitti_as_pcd_folder
     out = tmp_path / "out"
     assert curate_main(["--dataset", "folder", "--root", str(scans), "--poses", str(poses_file), "--out", str(out),
-                        "--workers", "1", "--no-progress", "--set", "keyframes.min_distance=0.5"]) == 0
+                        "--workers", "1", "--no-progress", "--set", "keyframes.min_distance=0.5", "--descriptor", "fpfh"]) == 0
     with SampleReader(out) as reader:
         assert reader.keys and all(k.startswith("folder_my_scans_scan_") for k in reader.keys)
         for key in reader.keys:
@@ -54,7 +54,7 @@ def test_curate_folder_name_and_bad_input(kitti_as_pcd_folder, tmp_path, capsys)
     scans, poses_file, truth = kitti_as_pcd_folder
     out = tmp_path / "named"
     assert curate_main(["--dataset", "folder", "--name", "lab-robot", "--root", str(scans), "--poses", str(poses_file),
-                        "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+                        "--out", str(out), "--workers", "1", "--no-progress", "--descriptor", "fpfh"]) == 0
     samples = read_manifest(out)[0]
     assert set(samples["dataset"]) == {"lab-robot"} and set(samples["sequence"]) == {"my_scans"}
     capsys.readouterr()

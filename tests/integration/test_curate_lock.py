@@ -15,7 +15,8 @@ from pathlib import Path
 from curate.archive import read_manifest
 from curate.cli import main
 
-FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1"]
+FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1",
+        "--descriptor", "fpfh"]
 
 
 def args(synthetic_recording: Path, out: Path) -> list[str]:

@@ -15,7 +15,7 @@ from curate.cli import main
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
 
-FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress",
+FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--descriptor", "fpfh",
         "--set", "output.shard_max_samples=2", "--workers", "1"]
 
 

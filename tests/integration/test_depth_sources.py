@@ -56,7 +56,7 @@ def relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def curate(*args: str) -> int:
-    return curate_main([*args, "--workers", "1", "--no-progress"])
+    return curate_main([*args, "--workers", "1", "--no-progress", "--descriptor", "fpfh"])
 
 
 def read_samples(out: Path) -> list:

@@ -16,7 +16,8 @@ from train.cli import train_main
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = REPO / "configs" / "tiny.yaml"
-FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1"]
+FAST = ["--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5", "--no-progress", "--workers", "1",
+        "--descriptor", "fpfh"]
 
 
 @pytest.fixture

@@ -40,7 +40,7 @@ def test_kill_9_of_curate_leaves_no_worker(tmp_path):
     # Small voxels: each keyframe task takes seconds, the time a worker would outlive its parent.
     command = [sys.executable, "-m", "curate.cli", "--dataset", "synthetic", "--root", str(root), "--out",
                str(tmp_path / "out"), "--workers", "2", "--no-progress", "--set", "features.voxel_size=0.05",
-               "--set", "keyframes.min_distance=0.5"]
+               "--set", "keyframes.min_distance=0.5", "--descriptor", "fpfh"]
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.time() + 120

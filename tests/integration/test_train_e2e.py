@@ -32,7 +32,7 @@ def assert_rigid_poses(poses: np.ndarray, n_views: int) -> None:
 def test_curate_train_export_import_register(kitti_dataset, tmp_path, capsys):
     curated = tmp_path / "curated"
     assert curate_main(["--dataset", "kitti", "--root", str(kitti_dataset), "--out", str(curated), "--workers", "1",
-                        "--set", "keyframes.min_distance=0.5", "--no-progress"]) == 0
+                        "--set", "keyframes.min_distance=0.5", "--descriptor", "fpfh", "--no-progress"]) == 0
 
     run = tmp_path / "run"
     assert train_main(["--config", str(REPO / "configs" / "tiny.yaml"), f"data.manifests=[{{path: {curated}}}]",

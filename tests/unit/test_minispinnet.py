@@ -74,8 +74,40 @@ def test_shipped_weights_load_strictly(shared_weights, filename):
         "dim": 32,
         "weights_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "convention": "buffer",
+        "patch_neighbours": 511,
         "align": "z",
     }
+
+
+def test_packaged_weights_are_the_3dmatch_desc_tensors(shared_weights):
+    """The default (no weights given) loads the shipped safetensors file: BUFFER's 3DMatch tensors, bit for
+    bit, with its licence beside it, under 2 MB."""
+    from rap_model.features.minispinnet import PACKAGED_WEIGHTS
+
+    assert PACKAGED_WEIGHTS.suffix == ".safetensors" and PACKAGED_WEIGHTS.stat().st_size < 2 * 1024 * 1024
+    assert "MIT License" in (PACKAGED_WEIGHTS.parent / "LICENSE-BUFFER").read_text()
+    packaged = MiniSpinNetDescriptor(device="cpu")
+    original = torch.load(shared_weights / "buffer_3dmatch_desc.pth", map_location="cpu", weights_only=True)
+    loaded = packaged.net.state_dict()
+    assert set(loaded) == {k[len("Desc."):] for k in original if k.startswith("Desc.")}
+    assert all(torch.equal(loaded[k], original["Desc." + k]) for k in loaded)
+    identity = packaged.identity()
+    assert identity["weights"] == "packaged:minispinnet_3dmatch"
+    assert identity["weights_sha256"] == hashlib.sha256(PACKAGED_WEIGHTS.read_bytes()).hexdigest()
+
+
+def test_safetensors_weights_load_like_the_pth(kitti_weights, kitti_view, tmp_path):
+    from safetensors.torch import save_file
+
+    down, keypoints = kitti_view
+    state = torch.load(kitti_weights, map_location="cpu", weights_only=True)
+    save_file({k: v.contiguous() for k, v in state.items() if k.startswith("Desc.")}, tmp_path / "desc.safetensors")
+    a = MiniSpinNetDescriptor(weights=kitti_weights, device="cpu").compute(down, keypoints[:8], RADIUS)
+    b = MiniSpinNetDescriptor(weights=tmp_path / "desc.safetensors", device="cpu").compute(down, keypoints[:8], RADIUS)
+    np.testing.assert_array_equal(a, b)
+    (tmp_path / "broken.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}")
+    with pytest.raises(ValueError, match=r"broken\.safetensors: cannot read MiniSpinNet weights"):
+        MiniSpinNetDescriptor(weights=tmp_path / "broken.safetensors")
 
 
 def test_bare_state_dict_loads_like_the_whole_model(kitti_weights, kitti_view, tmp_path):

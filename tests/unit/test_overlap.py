@@ -98,3 +98,21 @@ def test_is_connected():
         is_connected(np.ones((2, 3)), 0.1)
     with pytest.raises(ValueError, match="square"):
         is_connected(np.ones((0, 0)), 0.1)
+
+
+def test_overlap_subsample_is_seeded_and_bounded():
+    from curate.stages.overlap import overlap_subsample
+
+    points = np.random.default_rng(0).uniform(-50, 50, (30000, 3))
+    a = overlap_subsample(points, 20000, np.random.default_rng(1))
+    b = overlap_subsample(points, 20000, np.random.default_rng(1))
+    c = overlap_subsample(points, 20000, np.random.default_rng(2))
+    assert a.shape == (20000, 3) and np.array_equal(a, b) and not np.array_equal(a, c)
+    assert len(np.unique(a, axis=0)) == 20000 and np.isin(a[:, 0], points[:, 0]).all()  # distinct points of the cloud
+    assert overlap_subsample(points, None, np.random.default_rng(1)) is points
+    np.testing.assert_array_equal(overlap_subsample(points[:100], 20000, np.random.default_rng(1)), points[:100])
+    # Fewer points keep fewer sparse voxels: the subsampled IoU of a cloud with itself shifted differs from the exact one.
+    shifted = points + [1.0, 0.0, 0.0]
+    exact = overlap_ratio(voxel_keys(points, 2.0), voxel_keys(shifted, 2.0))
+    sampled = overlap_ratio(voxel_keys(a, 2.0), voxel_keys(overlap_subsample(shifted, 20000, np.random.default_rng(1)), 2.0))
+    assert 0 < sampled < exact

@@ -24,7 +24,9 @@ def road(n_keyframes, visible=15.0, spacing=1.0):
     return geometry, positions
 
 
-SCAN = SearchConfig(beta=0.2, t_max=20, n_min=2, n_max=5, f_min=1, f_max=1, d_max=25.0, eps_overlap=0.05)
+# The literal rules of the first tests: every IoU above eps_overlap is an edge, N is not lowered on failure.
+SCAN = SearchConfig(beta=0.2, t_max=20, n_min=2, n_max=5, f_min=1, f_max=1, d_max=25.0, eps_overlap=0.05,
+                    eps_overlap_max=1.0, fallback=False)
 
 
 def assert_valid(result: SearchResult, cfg: SearchConfig, n_keyframes: int, geometry):
@@ -42,10 +44,11 @@ def assert_valid(result: SearchResult, cfg: SearchConfig, n_keyframes: int, geom
             assert cfg.f_min <= length <= cfg.f_max and 0 <= start and start + length <= n_keyframes
         views = [geometry(start, length) for start, length in intervals]
         centres = np.stack([v.centre for v in views])
-        assert np.linalg.norm(centres[:, None] - centres[None], axis=-1).max() <= cfg.d_max
+        distances = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+        assert distances.max() <= cfg.d_max and distances[np.triu_indices(len(views), 1)].min() >= cfg.d_min
         np.testing.assert_array_equal(sample.overlap, overlap_matrix([v.keys for v in views]))
-        assert is_connected(sample.overlap, cfg.eps_overlap)
-        assert 1 <= sample.attempts <= cfg.t_max
+        assert is_connected(sample.overlap, cfg.eps_overlap, cfg.eps_overlap_max)
+        assert 1 <= sample.attempts <= cfg.t_max * ((cfg.n_max - cfg.n_min + 1) if cfg.fallback else 1)
         key = tuple(intervals)
         assert key not in seen
         seen.add(key)
@@ -161,3 +164,58 @@ def test_bad_arguments():
         search_samples(20, geometry, SCAN, rng, positions, target=-1)
     # The literal algorithm needs no positions.
     assert search_samples(20, geometry, SCAN, rng, proposal="uniform").targets == 4
+
+
+# ---------------------------------------------------------------- RAP's rules (the defaults)
+
+
+def test_near_duplicate_views_make_no_edge():
+    """Views 1 m apart on a road they see 15 m of overlap by ~0.94: above the 0.8 cap, so no sample pairs
+    neighbouring keyframes; without the cap (eps_overlap_max = 1) they are accepted."""
+    geometry, positions = road(60)
+    capped = replace(SCAN, eps_overlap_max=0.8, n_max=2, beta=0.5)
+    result = search_samples(60, geometry, capped, np.random.default_rng(0), positions)
+    assert_valid(result, capped, 60, geometry)
+    assert result.samples and all(s.overlap[0, 1] <= 0.8 for s in result.samples)
+    assert all(b - a > 1 for s in result.samples for (a, _), (b, _) in [s.intervals])
+    uncapped = search_samples(60, geometry, replace(capped, eps_overlap_max=1.0), np.random.default_rng(0), positions)
+    assert any(s.overlap[0, 1] > 0.8 for s in uncapped.samples)
+    assert not is_connected(np.array([[1.0, 0.9], [0.9, 1.0]]), 0.1, 0.8)
+    assert is_connected(np.array([[1.0, 0.5], [0.5, 1.0]]), 0.1, 0.8)
+
+
+def test_minimum_centre_distance():
+    geometry, positions = road(80)
+    cfg = replace(SCAN, d_min=6.0, n_max=3, t_max=30)
+    result = search_samples(80, geometry, cfg, np.random.default_rng(1), positions)
+    assert result.samples and result.rejections.get("centres_too_close", 0) > 0
+    assert_valid(result, cfg, 80, geometry)
+
+
+def test_fallback_lowers_the_number_of_views():
+    """Views see 3 m of road and all centres must lie within d_max = 2.5 m: at most 3 neighbouring keyframes
+    fit. Drawing N in {4, 5} never succeeds; the fallback goes down to 3 or 2 views and succeeds."""
+    geometry, positions = road(40, visible=1.0)
+    cfg = replace(SCAN, n_min=2, n_max=5, d_max=2.5, t_max=10, eps_overlap=0.05, beta=0.25)
+    plain = search_samples(40, geometry, replace(cfg, fallback=False), np.random.default_rng(2), positions)
+    fallback = search_samples(40, geometry, replace(cfg, fallback=True), np.random.default_rng(2), positions)
+    assert_valid(fallback, replace(cfg, fallback=True), 40, geometry)
+    assert len(fallback.samples) > len(plain.samples)
+    assert {len(s.intervals) for s in fallback.samples} <= {2, 3}
+    assert max(s.attempts for s in fallback.samples) > cfg.t_max  # some needed a lower N
+
+
+def test_frames_per_view_follow_the_truncated_gaussian():
+    """F ~ the reference's truncated Gaussian: mean f_min + 0.2 (f_max - f_min) before truncation, so most
+    submaps are short; "uniform" is U{f_min, f_max}."""
+    from curate.stages.search import draw_frames
+
+    cfg = SearchConfig(f_min=1, f_max=600)
+    gaussian = draw_frames(cfg, np.random.default_rng(0), 20000)
+    uniform = draw_frames(replace(cfg, frames="uniform"), np.random.default_rng(0), 20000)
+    assert gaussian.min() >= 1 and gaussian.max() <= 600 and uniform.min() >= 1 and uniform.max() <= 600
+    # Truncated N(120.8, 209.65) on [1, 600]: mean ~ 214; uniform: 300.5.
+    assert 200 < gaussian.mean() < 230 and 290 < uniform.mean() < 311
+    assert np.median(gaussian) < np.median(uniform) - 80
+    np.testing.assert_array_equal(gaussian, draw_frames(cfg, np.random.default_rng(0), 20000))
+    assert (draw_frames(SearchConfig(f_min=3, f_max=3), np.random.default_rng(0), 5) == 3).all()
