@@ -44,11 +44,13 @@ PRESET_RECORDING_KEYS = ("source", "topic", "lidar_frame", "base_frame", "pose_t
 @dataclass
 class KeyframeConfig:
     """A frame becomes a keyframe once the sensor moved min_distance or turned min_rotation_deg since
-    the last keyframe, and at least min_time passed (frames of a stationary sensor are redundant)."""
+    the last keyframe, and at least min_time passed and min_frames frames followed it (frames of a
+    stationary sensor are redundant). Defaults: RAP's filter_keyframes_by_motion; indoor presets their own."""
 
     min_time: float = 0.0
-    min_distance: float = 1.0
-    min_rotation_deg: float = 10.0
+    min_distance: float = 0.5
+    min_rotation_deg: float = 5.0
+    min_frames: int = 1  # frames from one keyframe to the next, at least (RAP's min_frame_interval)
 
 
 @dataclass
@@ -161,6 +163,12 @@ class OutputConfig:
 class SplitConfig:
     validation: list[str] = field(default_factory=list)  # sequences kept out of training
     validation_fraction: float = 0.0  # else: this fraction of samples (by key hash) is validation
+    # Benchmark test scenes (presets: manifests/benchmark_test_scenes.yaml): a sequence named so, or one of
+    # its sub-sequences (`SCENE-seq-01`), is validation whatever the rules above say.
+    test_scenes: list[str] = field(default_factory=list)
+
+    def is_test_scene(self, sequence: str) -> bool:
+        return any(sequence == scene or sequence.startswith(scene + "-") for scene in self.test_scenes)
 
 
 @dataclass
@@ -199,6 +207,16 @@ def load_presets() -> dict:
         raise CurationError(f"{path}: cannot read the dataset presets ({e.strerror})") from None
 
 
+def benchmark_test_scenes(dataset: str) -> list[str]:
+    """The benchmark test scenes (manifests/benchmark_test_scenes.yaml) held in `dataset`'s recordings."""
+    path = manifests_dir() / "benchmark_test_scenes.yaml"
+    try:
+        lists = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise CurationError(f"{path}: cannot read the benchmark test scenes ({e.strerror})") from None
+    return [str(scene) for entry in lists.values() if dataset in entry["datasets"] for scene in entry["scenes"]]
+
+
 def preset_overrides(dataset: str, kind: str) -> dict:
     """The paper's table row for (dataset, kind) as config overrides."""
     presets = load_presets()
@@ -221,6 +239,9 @@ def preset_overrides(dataset: str, kind: str) -> dict:
             features[key] = row[key]
     out: dict[str, Any] = {"dataset": dataset, "kind": kind, "search": search, "features": features}
     split = {k: entry[k] for k in ("validation", "validation_fraction") if k in entry}
+    test_scenes = benchmark_test_scenes(dataset)
+    if test_scenes:
+        split["test_scenes"] = test_scenes
     if split:
         out["split"] = split
     if entry.get("keyframes"):  # e.g. the indoor thresholds of the depth-camera presets
@@ -298,6 +319,8 @@ def validate(c: CurateConfig) -> None:
         (0.0 <= s.f_mean <= 1.0 and s.f_std > 0, "search.f_mean must be in [0, 1] and search.f_std positive"),
         (c.features.voxel_size > 0, "features.voxel_size must be positive"),
         (c.recording.min_points >= 1, "recording.min_points must be at least 1"),
+        (c.keyframes.min_frames >= 1, "keyframes.min_frames must be at least 1"),
+        (0.0 <= c.split.validation_fraction < 1.0, "split.validation_fraction must be in [0, 1)"),
         (c.recording.max_coordinate > 0, "recording.max_coordinate must be positive"),
         (c.features.k_min <= c.features.k_max, "features.k_min must not exceed features.k_max"),
         (c.kind != "scan" or s.f_max == 1, f"search.f_max is {s.f_max} but scan samples have one keyframe per view (f_max = 1)"),

@@ -71,8 +71,9 @@ def sample_key(dataset: str, sequence: str, kind: str, index: int) -> str:
 
 
 def split_of(key: str, sequence: str, config: CurateConfig, held_out: bool = False) -> str:
-    """held_out: the source says the sequence belongs to a test split (ModelNet40's official test objects)."""
-    if held_out or sequence in config.split.validation:
+    """held_out: the source says the sequence belongs to a test split (ModelNet40's official test objects);
+    a benchmark's test scene is never training either."""
+    if held_out or sequence in config.split.validation or config.split.is_test_scene(sequence):
         return "val"
     if config.split.validation_fraction > 0:
         return "val" if zlib.crc32(key.encode()) / 2**32 < config.split.validation_fraction else "train"

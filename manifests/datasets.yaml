@@ -13,7 +13,10 @@
 #                     its #Clouds, the keyframes they were drawn from), else 0.1 (RAP's)
 # paper_samples and paper_clouds are the paper's #Samples and #Clouds.
 # `validation` lists the sequences kept out of training (the paper's rule: those used by test benchmarks);
-# datasets without one keep `validation_fraction` of their samples for in-sequence validation.
+# datasets without one keep `validation_fraction` of their samples (0.1: the paper's ~9:1) for in-sequence
+# validation; ModelNet40's official test split is held out by its source. Benchmark test scenes
+# (benchmark_test_scenes.yaml, beside this file) are validation in every dataset that lists them.
+# `keyframes:` where a dataset needs other thresholds than the default 0.5 m / 5 deg (RAP's).
 #
 # `recording:` (the eleven LiDAR datasets beyond KITTI, which curate reads natively): the form a dataset is
 # distributed in and how curate reads it. Keys:
@@ -45,6 +48,7 @@ kitti:
 kitti360:
   scenario: "Germany; urban"
   sensor: Velodyne-64
+  validation_fraction: 0.1
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 3002, paper_clouds: 6223}
   submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 7530, paper_clouds: 21255}
   recording:
@@ -58,6 +62,7 @@ kitti360:
 apollo:
   scenario: "USA; urban & highway"
   sensor: Velodyne-64
+  validation_fraction: 0.1
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 3343, paper_clouds: 7874}
   submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 6660, paper_clouds: 25036}
   recording:
@@ -72,6 +77,7 @@ apollo:
 mulran:
   scenario: "South Korea; urban & campus"
   sensor: Ouster-64
+  validation_fraction: 0.1
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.02,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 898, paper_clouds: 1900}
   submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1388, paper_clouds: 4477}
   recording:
@@ -85,6 +91,7 @@ mulran:
 oxford_spires:
   scenario: "UK; campus"
   sensor: Hesai-64
+  validation_fraction: 0.1
   scan:   {n_max: 10, f_max: 1,   d_max: 60.0,  eps_overlap: 0.02,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1356, paper_clouds: 5781}
   submap: {n_max: 10, f_max: 200, d_max: 150.0, d_min: 10.0, eps_overlap: 0.01,  alpha_s: 0.1,  v_d: 0.25, paper_samples: 541, paper_clouds: 2763}
   recording:
@@ -98,6 +105,7 @@ oxford_spires:
 vbr:
   scenario: "Italy; urban & campus"
   sensor: Ouster-64
+  validation_fraction: 0.1
   scan:   {n_max: 8,  f_max: 1,   d_max: 80.0,  eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 3371, paper_clouds: 8647}
   submap: {n_max: 10, f_max: 500, d_max: 300.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1906, paper_clouds: 8511}
   recording:
@@ -111,6 +119,7 @@ vbr:
 urbannav:
   scenario: "China; urban"
   sensor: Velodyne-32
+  validation_fraction: 0.1
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1912, paper_clouds: 4228}
   submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 979, paper_clouds: 3540}
   recording:
@@ -125,6 +134,7 @@ urbannav:
 helipr:
   scenario: "South Korea; urban"
   sensor: "Ouster-128, Avia, Aeva"
+  validation_fraction: 0.1
   scan:   {n_max: 8,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25, paper_samples: 1808, paper_clouds: 3691}
   submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 3624, paper_clouds: 10882}
   recording:
@@ -172,6 +182,7 @@ nuscenes:
 kitti_carla:
   scenario: "Synthetic; urban"
   sensor: Simulated-64
+  validation_fraction: 0.1
   submap: {n_max: 10, f_max: 600, d_max: 400.0, d_min: 10.0, eps_overlap: 0.005, alpha_s: 0.05, v_d: 0.25, paper_samples: 1733, paper_clouds: 7729}
   recording:
     distributed_as: "per sequence (Town01..Town07) generated/frames/frame_NNNN.ply, one per 10 Hz sweep: binary PLY, x y z cos_angle_lidar_surface timestamp float32 + instance semantic uint32 per point, each packet's points in the LiDAR frame at the packet's time (not motion-compensated) + generated/full_poses_lidar.txt"
@@ -183,6 +194,7 @@ kitti_carla:
 3dmatch:
   scenario: "USA; office & apartment"
   sensor: "Kinect, RealSense, etc."
+  validation_fraction: 0.1
   keyframes: {min_distance: 0.1, min_rotation_deg: 10.0}   # indoor hand-held camera at 30 Hz
   scan:   {n_max: 2,  f_max: 1,   d_max: 10.0,  eps_overlap: 0.02,  alpha_s: 1.0,  v_d: 0.02, paper_samples: 7044, paper_clouds: 14088}
   submap: {n_max: 16, f_max: 10,  d_max: 10.0,  eps_overlap: 0.01,  alpha_s: 0.5,  v_d: 0.02, paper_samples: 3904, paper_clouds: 29314}
@@ -199,6 +211,7 @@ kitti_carla:
 scannet:
   scenario: "USA; office & apartment"
   sensor: Structure sensor
+  validation_fraction: 0.1
   keyframes: {min_distance: 0.1, min_rotation_deg: 10.0}
   submap: {n_max: 24, f_max: 50,  d_max: 15.0,  eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.02, paper_samples: 10840, paper_clouds: 75299}
   recording:
@@ -215,6 +228,7 @@ scannet:
 scannetpp:
   scenario: "Germany; office & apartment"
   sensor: "Faro, DSLR, iPhone"
+  validation_fraction: 0.1
   scan:   {n_max: 24, f_max: 1,   d_max: 15.0,  eps_overlap: 0.01,  alpha_s: 0.5,  v_d: 0.02, paper_samples: 9306, paper_clouds: 101743}
   recording:
     distributed_as: "per scene Faro laser scans (scans/), DSLR images with COLMAP poses, iPhone RGB-D video (iphone/rgb.mkv, depth.bin, pose_intrinsic_imu.json)"
@@ -226,6 +240,7 @@ scannetpp:
 nss:
   scenario: "USA; office & construction site"
   sensor: Matterport camera
+  validation_fraction: 0.1
   scan:   {n_max: 20, f_max: 1,   d_max: 30.0,  eps_overlap: 0.001, alpha_s: 0.2,  v_d: 0.05, paper_samples: 17275, paper_clouds: 72866}
   recording:
     distributed_as: "NSS (Sun et al. 2023): per building fused point-cloud fragments (.ply) with their ground-truth poses and pose-graph metadata"

@@ -1,8 +1,8 @@
 """Keyframe selection from poses and times alone (the points of a frame are never read for it).
 
 A frame becomes a keyframe once the sensor moved at least `min_distance` or turned at least
-`min_rotation_deg` since the last keyframe, and at least `min_time` passed since it. Frame 0 is always
-a keyframe. Measuring against the last keyframe (not the previous frame) lets slow motion add up.
+`min_rotation_deg` since the last keyframe, and at least `min_time` passed and `min_frames` frames
+followed since it. Frame 0 is always a keyframe. Measuring against the last keyframe (not the previous frame) lets slow motion add up.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def select_keyframes(poses: np.ndarray, times: np.ndarray | None, cfg: KeyframeC
     keyframes = [0]
     last = 0
     for i in range(1, len(poses)):
-        if times[i] - times[last] < cfg.min_time:
+        if times[i] - times[last] < cfg.min_time or i - last < cfg.min_frames:
             continue
         moved = np.linalg.norm(poses[i, :3, 3] - poses[last, :3, 3]) >= cfg.min_distance
         if moved or rotation_angle_deg(poses[last, :3, :3], poses[i, :3, :3]) >= cfg.min_rotation_deg:

@@ -55,8 +55,13 @@ def relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.inv(a) @ b
 
 
+# The test recordings are five frames close together: their views overlap by more than RAP's 0.8 edge cap, and
+# the generic rgbd preset's beta (0.1) would aim for one sample. These tests are about the sources.
+SOURCE_TESTS = ["--set", "search.eps_overlap_max=1.0", "--set", "search.beta=0.5"]
+
+
 def curate(*args: str) -> int:
-    return curate_main([*args, "--workers", "1", "--no-progress", "--descriptor", "fpfh"])
+    return curate_main([*args, "--workers", "1", "--no-progress", "--descriptor", "fpfh", *SOURCE_TESTS])
 
 
 def read_samples(out: Path) -> list:

@@ -72,3 +72,19 @@ def test_single_frame_and_sorted_output():
 def test_bad_input_is_rejected(poses, times, message):
     with pytest.raises(ValueError, match=message):
         select_keyframes(poses, times, KeyframeConfig())
+
+
+def test_min_frames_is_a_frame_gap():
+    """RAP's min_frame_interval: with a gap of 3 frames, a sensor moving 1 m per frame gets every third frame."""
+    poses = np.repeat(np.eye(4)[None], 10, axis=0)
+    poses[:, 0, 3] = np.arange(10.0)
+    np.testing.assert_array_equal(select_keyframes(poses, None, KeyframeConfig()), np.arange(10))
+    np.testing.assert_array_equal(select_keyframes(poses, None, KeyframeConfig(min_frames=3)), [0, 3, 6, 9])
+
+
+def test_default_thresholds_are_the_references():
+    from curate.config import build_config
+
+    assert (KeyframeConfig().min_distance, KeyframeConfig().min_rotation_deg, KeyframeConfig().min_frames) == (0.5, 5.0, 1)
+    assert build_config("kitti", "scan").keyframes.min_distance == 0.5
+    assert build_config("3dmatch", "scan").keyframes.min_distance == 0.1  # indoor presets keep their own
