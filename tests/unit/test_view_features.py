@@ -111,3 +111,20 @@ def test_fps_start_is_drawn_from_the_seed():
 def test_bad_rotation_is_refused():
     with pytest.raises(ValueError, match=r"view rotation must have shape \(3, 3\)"):
         extract_view_features(np.zeros((10, 3), np.float32), KeypointConfig(), build_descriptor("fpfh"), rotation=np.eye(4))
+
+
+def test_without_torch_the_default_descriptor_names_the_fix():
+    """curate's core install has no torch: the default MiniSpinNet then stops with one line naming the extra
+    and --descriptor fpfh (torch hidden from a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from curate.config import DescriptorConfig\n"
+            "from curate.errors import CurationError\n"
+            "try:\n    DescriptorConfig().build()\nexcept CurationError as e:\n    print(e)\n"
+            "print(DescriptorConfig(name='fpfh').build().dim)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "descriptor minispinnet needs torch (pip install 'rap-train[model]'), or pass --descriptor fpfh", "33"]
