@@ -164,8 +164,10 @@ def test_bag_samples_equal_the_kitti_layout(kitti_curated, tmp_path, container):
         # The same frames; only the KITTI layout has a file per frame to name (views' frame_names).
         assert [(v["frames"], v["reference_frame"]) for v in a[key].meta["views"]] == \
                [(v["frames"], v["reference_frame"]) for v in b[key].meta["views"]]
-        np.testing.assert_array_equal(a[key].keypoints, b[key].keypoints)
-        np.testing.assert_array_equal(a[key].features, b[key].features)
+        # Views are described rotated by their poses (descriptor.frame=gravity), and the poses file's text
+        # rounds them (< 1e-6): keypoints and features agree to that, not bit for bit.
+        np.testing.assert_allclose(a[key].keypoints, b[key].keypoints, atol=1e-5)
+        np.testing.assert_allclose(a[key].features, b[key].features, atol=1e-4)
         np.testing.assert_allclose(a[key].poses, b[key].poses, atol=1e-6)
     assert b[next(iter(b))].meta["source"]["poses"]["from"] == "file"
 
