@@ -64,6 +64,9 @@ def curated_synthetic(tmp_path_factory) -> Path:
     write_synthetic(root / "recording", frames=14, seed=3, sequences=("00", "01"), lidar=LidarModel(beams=32, columns=900))
     assert curate_main(["--dataset", "synthetic", "--root", str(root / "recording"), "--out", str(root / "curated"),
                         "--workers", "1", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
+                        # The first defaults' sparser keypoints (v_c = 8 v_d, k_min 32): small samples keep the
+                        # training tests fast; the reference density is tested in test_curate.py.
+                        "--set", "features.coverage_voxel=4.0", "--set", "features.k_min=32",
                         "--descriptor", "fpfh", "--no-progress"]) == 0
     return root / "curated"
 
