@@ -45,7 +45,7 @@ from .errors import CurationError
 from .output import OutputFolder, safe_name, shard_prefix
 from .pool import TaskPool
 from .sources import PrepareContext, SourceSpec, source_type
-from .stages.features import descriptor_for
+from .stages.features import descriptor_for, descriptor_identity
 from .stages.keyframe_store import KeyframeStore
 from .stages.keyframes import select_keyframes
 from .stages.interval_keys import IntervalKeys
@@ -73,8 +73,9 @@ def sample_key(dataset: str, sequence: str, kind: str, index: int) -> str:
 
 
 def split_of(key: str, sequence: str, config: CurateConfig, held_out: bool = False) -> str:
-    """held_out: the source says the sequence belongs to a test split (ModelNet40's official test objects)."""
-    if held_out or sequence in config.split.validation:
+    """held_out: the source says the sequence belongs to a test split (ModelNet40's official test objects);
+    a benchmark's test scene is never training either."""
+    if held_out or sequence in config.split.validation or config.split.is_test_scene(sequence):
         return "val"
     if config.split.validation_fraction > 0:
         return "val" if zlib.crc32(key.encode()) / 2**32 < config.split.validation_fraction else "train"
@@ -306,10 +307,10 @@ class CurationPipeline:
                 "deskew": config.deskew.mode,
                 "source_deskewed": bool(source.deskewed),
             },
-            "descriptor": {**descriptor_for(config.descriptor).identity(), "radius": config.features.patch_radius},
+            "descriptor": descriptor_identity(config),
             "source": source.describe(),
         }
-        # Everything that makes two descriptors incomparable (weights hash, convention, patch radius),
+        # Everything that makes two descriptors incomparable (weights hash, conventions, patch radius),
         # as one manifest column, so that training can refuse to mix them.
         meta["descriptor_id"] = hashlib.sha256(
             json.dumps(meta["descriptor"], sort_keys=True, default=str).encode()).hexdigest()[:16]

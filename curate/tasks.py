@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rap_model.seeding import int_seed
+from rap_model.seeding import int_seed, rng
 
 from .archive import encode_sample, sample_row
 from .config import KINDS, CurateConfig
@@ -26,7 +26,7 @@ from .sources import SourceSpec
 from .stages.deskew import deskew_frame, wants_deskew
 from .stages.features import describe_view
 from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
-from .stages.overlap import voxel_keys
+from .stages.overlap import overlap_subsample, voxel_keys
 from .stages.view_cache import ViewCache, view_address
 from .stages.views import accumulate_view
 from .timing import StageTimer
@@ -110,11 +110,14 @@ def prepare_keyframe(task: KeyframeTask) -> KeyframeResult:
                 raise FrameError(f"{task.spec.sequence}/{task.frame}: no points left after deskewing and voxelization",
                                  task.spec.sequence, task.frame)
             world = points.astype(np.float64) @ frame.pose[:3, :3].T + frame.pose[:3, 3]
-            keys = voxel_keys(world, config.search.overlap_voxel(config.features.voxel_size))
+            sampled = overlap_subsample(world, config.search.overlap_points,
+                                        rng(config.seed, task.spec.dataset, task.spec.sequence, task.frame, "overlap"))
+            keys = voxel_keys(sampled, config.search.overlap_voxel(config.features.voxel_size))
         store.put_frame(KeyframeRecord(task.frame, frame.pose, points, keys, world.mean(axis=0)))
         if task.scan_features:
             with timer("descriptors"):
-                view = describe_view(points, config, view_seed(config, task.spec.dataset, task.spec.sequence, task.frame))
+                view = describe_view(points, config, view_seed(config, task.spec.dataset, task.spec.sequence, task.frame),
+                                     frame.pose)
                 store.put_scan_features(task.frame, ScanFeatures(view.keypoints, view.features))
     except FrameError as e:
         message = str(e) if e.sequence is not None else f"sequence {task.spec.sequence}: {e}"
@@ -205,7 +208,7 @@ def _submap_view(task: SampleTask, store: KeyframeStore, frames: list, timer: St
         return view_points, cached.keypoints, cached.features, pose
     with timer("descriptors"):
         seed = view_seed(config, task.meta_base["dataset"], task.meta_base["sequence"], frames[0], frames[-1], len(frames))
-        view = describe_view(view_points, config, seed)
+        view = describe_view(view_points, config, seed, pose)
     if cache is not None:
         with timer("views"):
             cache.put(address, ScanFeatures(view.keypoints, view.features))
