@@ -21,6 +21,9 @@ from conftest import shared_dir
 
 REDWOOD = Path(os.environ.get("RAP_TEST_DATA", shared_dir() / "data")) / "rgbd-redwood"
 REDWOOD_K = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+# A few frames close together: their views overlap by more than RAP's 0.8 edge cap, and the preset's beta (0.1)
+# would aim for one sample. The test is about the source, so FPFH (no torch) describes the views.
+SOURCE_TESTS = ["--set", "search.eps_overlap_max=1.0", "--set", "search.beta=0.5", "--descriptor", "fpfh"]
 
 
 def redwood_poses() -> np.ndarray:
@@ -59,7 +62,7 @@ def test_scannetpp_iphone_frames_with_their_own_intrinsics(tmp_path):
     out = tmp_path / "out"
     assert curate_main(["--dataset", "scannetpp", "--root", str(tmp_path), "--sequences", "0a5c013435", "--out", str(out),
                         "--set", "keyframes.min_distance=0.01", "--set", "features.voxel_size=0.05", "--workers", "1",
-                        "--no-progress"]) == 0
+                        "--no-progress", *SOURCE_TESTS]) == 0
     from curate.archive import SampleReader, read_manifest
 
     table = read_manifest(out)[0]

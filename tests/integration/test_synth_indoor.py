@@ -14,6 +14,9 @@ from curate.sources.poses_io import read_poses
 from curate.synth.indoor import INTRINSICS, render_depth, write_indoor
 
 K = ["--intrinsics", str(INTRINSICS.fx), str(INTRINSICS.fy), str(INTRINSICS.cx), str(INTRINSICS.cy)]
+# A few frames close together: their views overlap by more than RAP's 0.8 edge cap, and the preset's beta (0.1)
+# would aim for one sample. The test is about the source, so FPFH (no torch) describes the views.
+SOURCE_TESTS = ["--set", "search.eps_overlap_max=1.0", "--set", "search.beta=0.5", "--descriptor", "fpfh"]
 
 
 def read_samples(out):
@@ -75,7 +78,7 @@ def test_curated_indoor_samples_have_the_true_poses_and_the_floor_up(room, tmp_p
     out = tmp_path / "out"
     # 5 cm voxels instead of the preset's 2 cm: poses and gravity do not depend on them, descriptors get 6x cheaper
     assert curate_main(["--dataset", "rgbd", "--source", "tum", "--root", str(room), "--out", str(out), *K,
-                        "--set", "features.voxel_size=0.05", "--workers", "1", "--no-progress"]) == 0
+                        "--set", "features.voxel_size=0.05", "--workers", "1", "--no-progress", *SOURCE_TESTS]) == 0
     samples = read_samples(out)
     assert len(samples) >= 2
     truth = read_poses(room / "room" / "groundtruth.txt").poses
