@@ -22,7 +22,6 @@ repair of damaged shards needs the search order, so it lives here with the run.)
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import sys
@@ -45,7 +44,7 @@ from .errors import CurationError
 from .output import OutputFolder, safe_name, shard_prefix
 from .pool import TaskPool
 from .sources import PrepareContext, SourceSpec, source_type
-from .stages.features import descriptor_for, descriptor_identity
+from .stages.features import descriptor_for, descriptor_id, descriptor_identity
 from .stages.keyframe_store import KeyframeStore
 from .stages.keyframes import select_keyframes
 from .stages.interval_keys import IntervalKeys
@@ -310,10 +309,8 @@ class CurationPipeline:
             "descriptor": descriptor_identity(config),
             "source": source.describe(),
         }
-        # Everything that makes two descriptors incomparable (weights hash, conventions, patch radius),
-        # as one manifest column, so that training can refuse to mix them.
-        meta["descriptor_id"] = hashlib.sha256(
-            json.dumps(meta["descriptor"], sort_keys=True, default=str).encode()).hexdigest()[:16]
+        # What makes two descriptors incomparable, as one manifest column, so that training can refuse to mix them.
+        meta["descriptor_id"] = descriptor_id(meta["descriptor"])
         return meta
 
     def search(self, spec: SourceSpec, kind: str, keyframes: Keyframes, poses: np.ndarray) -> SearchResult:

@@ -25,11 +25,10 @@ curate --dataset synthetic --source rosbag --root "$OUT/recording" --out "$OUT/c
 curate inspect "$OUT/curated"
 
 [ -f "$OUT/recording-indoor/room/truth.json" ] || curate synth --indoor --out "$OUT/recording-indoor" --frames 16 --seed 0
-# 5 cm voxels (the rgbd preset's 2 cm cost 6x the descriptor time); the FPFH patch radius is set to the outdoor
-# set's (20 x 0.25 m = 100 x 0.05 m) because training takes one descriptor, radius included, over its manifests.
+# 5 cm voxels: the rgbd preset's 2 cm cost 6x the descriptor time of this small demo.
 curate --dataset rgbd --source tum --root "$OUT/recording-indoor" --out "$OUT/curated-indoor" --kind scan --seed 0 \
        --workers "$WORKERS" --intrinsics 262.5 262.5 159.5 119.5 \
-       --set features.voxel_size=0.05 --set features.patch_radius_factor=100
+       --set features.voxel_size=0.05
 curate inspect "$OUT/curated-indoor"
 
 rap-train --config configs/tiny.yaml --resume auto \

@@ -108,7 +108,7 @@ class SampleIndex:
     tokens: np.ndarray  # (S,) int64 keypoints
     n_views: np.ndarray  # (S,) int32
     sum_sq_view_tokens: np.ndarray  # (S,) int64 sum over views of K_i^2
-    descriptor_id: str | None = None  # hash of the descriptor's weights, convention and patch radius
+    descriptor_id: str | None = None  # hash of the descriptor's weights and conventions (curate.stages.features.descriptor_id)
 
     @classmethod
     def from_manifests(cls, manifests: Sequence[str | Path], split: str | None = "train") -> SampleIndex:
@@ -144,8 +144,8 @@ class SampleIndex:
             (name0, dim0, id0), (path, (name, dim, id_)) = descriptors[0], mismatched[0]
             raise TrainDataError(
                 f"manifests disagree on the descriptor: {paths[0]} has {name0} ({dim0}-d, id {id0}), {path} has "
-                f"{name} ({dim}-d, id {id_}); a model takes one descriptor (same weights, convention and patch "
-                "radius), so curate every dataset with the same one"
+                f"{name} ({dim}-d, id {id_}); a model takes one descriptor (same weights and conventions; the "
+                "patch radius may follow each dataset's voxel size), so curate every dataset with the same one"
             )
         return cls(
             manifests=paths,
@@ -188,8 +188,8 @@ def _read_index_columns(path: Path):
 
 
 def _single_descriptor(path: Path, table) -> tuple[str, int, str | None]:
-    """(name, dim, id) of the manifest's descriptor; the id (a hash of weights, convention and patch
-    radius, written by curate) is None for archives written without it."""
+    """(name, dim, id) of the manifest's descriptor; the id (a hash of weights and conventions, written
+    by curate) is None for archives written without it."""
     ids = (table.column("descriptor_id").to_pylist() if "descriptor_id" in table.column_names
            else [None] * table.num_rows)
     triples = sorted(set(zip(table.column("descriptor").to_pylist(), table.column("descriptor_dim").to_pylist(), ids)),

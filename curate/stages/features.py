@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -31,6 +32,15 @@ def descriptor_identity(config: CurateConfig) -> dict:
         "patch_context": config.features.patch_context,
         "frame": config.descriptor.frame,
     }
+
+
+def descriptor_id(identity: dict) -> str:
+    """The manifest's descriptor column: a hash of the identity less the patch radius. The radius follows
+    each dataset's voxel size (patches are normalised by it, as RAP's mixture of 17 datasets is described
+    with one MiniSpinNet at each dataset's scale), so datasets of other densities may be mixed in training;
+    weights, dimension and conventions may not. The radius itself stays in each sample's meta."""
+    comparable = {key: value for key, value in identity.items() if key != "radius"}
+    return hashlib.sha256(json.dumps(comparable, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def describe_view(points: np.ndarray, config: CurateConfig, seed: int, pose: np.ndarray):

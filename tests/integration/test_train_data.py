@@ -384,3 +384,24 @@ def test_manifests_with_other_descriptor_weights_or_radius_are_refused(curated_s
     assert SampleIndex.from_manifests([other]).descriptor_name == "fpfh"
     with pytest.raises(ValueError, match="disagree on the descriptor"):
         SampleIndex.from_manifests([curated_synthetic, other])
+
+
+
+def test_manifests_whose_patch_radius_follows_their_voxel_size_train_together(curated_synthetic, tmp_path):
+    """The descriptor id leaves out the patch radius: one descriptor at two voxel sizes (radii 10 m and
+    20 m) makes one index, as RAP's mixture of densities does; the radius stays in each sample's meta."""
+    from curate.archive import SampleReader
+    from curate.cli import main as curate_main
+
+    coarse = tmp_path / "coarse"
+    assert curate_main(["--dataset", "synthetic", "--root", str(curated_synthetic.parent / "recording"),
+                        "--out", str(coarse), "--workers", "1", "--set", "features.voxel_size=1.0",
+                        "--set", "keyframes.min_distance=0.5", "--set", "features.coverage_voxel=4.0",
+                        "--set", "features.k_min=32", "--descriptor", "fpfh", "--no-progress"]) == 0
+    radii = set()
+    for out in (curated_synthetic, coarse):
+        with SampleReader(out) as reader:
+            radii |= {reader.open(key).meta["descriptor"]["radius"] for key in reader.keys[:2]}
+    assert radii == {10.0, 20.0}
+    index = SampleIndex.from_manifests([curated_synthetic, coarse])
+    assert index.descriptor_name == "fpfh" and len(index.manifests) == 2
