@@ -1,16 +1,19 @@
 """Curation cost as a user pays it: the whole process wall, the sum of the stages, and the time in no
 stage (imports, pool start-up, report), per sample kind; and how each stage scales with the frames.
 
-    python -m bench.curate [--kitti] [--frames 16 32 64] [--kind scan submap] [--workers 1]
+    python -m bench.curate [--kitti] [--indoor 16 32] [--frames 16 32 64] [--kind scan submap] [--workers 1]
                            [--code /work/main .] [--descriptor minispinnet] [--set submap.search.f_max=8]
 
 Each run is a fresh `curate` process on the KITTI preset's parameters (the synthetic recording carries
-them; `--kitti` adds the real KITTI 00 frames of the test data), with `--code` naming the source trees
+them; `--kitti` adds the real KITTI 00 frames of the test data; `--indoor N` the embedded indoor
+recording of N depth frames, `curate synth --indoor`, curated as `--dataset rgbd --source tum` at 5 cm
+voxels like the demo's), with `--code` naming the source trees
 to run (the first is the baseline: each row then gives the ratio baseline / tree, all from this one
 invocation, so that a shared machine's load affects both alike). Prints:
 - per tree, kind and recording: process wall, stage sum (stage seconds summed over workers, as the
   done marker records them), wall - stage sum ("no stage"), descriptor seconds, and everything but
   descriptor computation as a share of the wall (target <= 30 % on a >= 1,000-frame recording);
+  then the seconds of each stage;
 - per tree and kind, the exponent of each stage's seconds (and the wall's) against the number of frames,
   a least-squares slope in log-log (target <= 1.1 for submaps at fixed F).
 """
@@ -40,10 +43,11 @@ def shared_dir() -> Path:
     return Path(os.environ.get("RAP_SHARED", REPO.parent / "shared"))
 
 
-def run_curate(code: Path, dataset: str, root: Path, out: Path, kind: str, workers: str, extra: list[str]) -> dict:
-    """One `curate` process of the tree `code` (its own packages first on the path); its wall and done markers."""
+def run_curate(code: Path, dataset: list[str], root: Path, out: Path, kind: str, workers: str, extra: list[str]) -> dict:
+    """One `curate` process of the tree `code` (its own packages first on the path); its wall and done markers.
+    `dataset`: the arguments that name the preset and source (and the recording's own options)."""
     shutil.rmtree(out, ignore_errors=True)
-    args = ["--dataset", dataset, "--root", str(root), "--out", str(out), "--kind", kind, "--workers", workers,
+    args = ["--dataset", *dataset, "--root", str(root), "--out", str(out), "--kind", kind, "--workers", workers,
             "--no-progress", *extra]
     env = dict(os.environ, PYTHONPATH=str(code), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     t0 = time.perf_counter()
@@ -80,25 +84,45 @@ def synthetic_root(out: Path, frames: int) -> Path:
     return root
 
 
+def indoor_root(out: Path, frames: int) -> Path:
+    from curate.synth.indoor import write_indoor
+
+    root = out / f"recording-indoor-{frames}"
+    if not (root / "room" / "truth.json").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        t0 = time.perf_counter()
+        write_indoor(root, frames=frames, seed=0)
+        print(f"indoor recording: {frames} frames in {time.perf_counter() - t0:.1f} s", flush=True)
+    return root
+
+
+def indoor_arguments() -> list[str]:
+    from curate.synth.indoor import INTRINSICS
+
+    return ["rgbd", "--source", "tum", "--intrinsics", *(str(v) for v in (INTRINSICS.fx, INTRINSICS.fy, INTRINSICS.cx,
+            INTRINSICS.cy)), "--set", "features.voxel_size=0.05"]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, nargs="+", default=[16, 32, 64], help="synthetic recording lengths")
     p.add_argument("--kitti", action="store_true", help="also the real KITTI 00 frames of the test data")
+    p.add_argument("--indoor", type=int, nargs="*", default=[], help="also indoor recordings of these lengths")
     p.add_argument("--kind", nargs="+", default=["scan", "submap"], choices=["scan", "submap"])
     p.add_argument("--workers", default="1", help="curate --workers (1: the stage sum is comparable to the wall)")
     p.add_argument("--code", type=Path, nargs="+", default=[REPO], help="source trees; the first is the baseline")
-    p.add_argument("--descriptor", default="fpfh", choices=["fpfh", "minispinnet"])
+    p.add_argument("--descriptor", default="minispinnet", choices=["fpfh", "minispinnet"])
     p.add_argument("--out", type=Path, default=Path("/tmp/rap-bench-curate"))
     p.add_argument("--set", dest="assignments", action="append", default=[])
     args = p.parse_args()
 
     extra = [a for s in args.assignments for a in ("--set", s)]
-    if args.descriptor == "minispinnet":
-        extra += ["--descriptor", "minispinnet", "--descriptor-weights", str(shared_dir() / "weights" / "buffer_kitti_desc.pth")]
-    recordings = [("synthetic", synthetic_root(args.out, n), f"synthetic {n}", n) for n in args.frames]
+    extra += ["--descriptor", args.descriptor]  # minispinnet: the packaged 3DMatch weights, curate's default
+    recordings = [(["synthetic"], synthetic_root(args.out, n), f"synthetic {n}", n) for n in args.frames]
+    recordings += [(indoor_arguments(), indoor_root(args.out, n), f"indoor {n}", None) for n in args.indoor]
     if args.kitti:
         kitti = Path(os.environ.get("RAP_TEST_DATA", shared_dir() / "data")) / "kitti" / "dataset"
-        recordings.insert(0, ("kitti", kitti, "KITTI 00", None))
+        recordings.insert(0, (["kitti"], kitti, "KITTI 00", None))
 
     results: dict = {}
     for kind in args.kind:
@@ -122,6 +146,13 @@ def main() -> None:
                 print(f"| [{i}] | {kind} | {label} | {r['frames']} | {r['samples']} | {r['wall']:.2f} | {stage_sum:.2f} "
                       f"| {r['wall'] - stage_sum:.2f} | {descriptors:.2f} | {100 * (r['wall'] - descriptors) / r['wall']:.0f} % "
                       f"| {base['wall'] / r['wall']:.2f}x |")
+
+    print("\nseconds per stage (summed over workers)")
+    for kind in args.kind:
+        for _, _, label, _ in recordings:
+            for i in range(len(args.code)):
+                stages = results[(i, kind, label)]["seconds"]
+                print(f"[{i}] {kind}, {label}: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(stages.items())))
 
     lengths = [n for _, _, _, n in recordings if n is not None]
     if len(lengths) > 1:
