@@ -219,13 +219,16 @@ def run_curate(argv: list[str]) -> int:
                          on_error=args.on_error, keep_cache=args.keep_cache, progress=not args.no_progress,
                          view_cache=not args.no_view_cache)
     pipeline = CurationPipeline(configs, options)
-    stats = pipeline.run(specs, figures=False)
-    print(format_summary(report_stats(stats)))
-    if pipeline.repairs:
-        print(f"\nfound damaged and repaired ({len(pipeline.repairs)}):")
-        print("\n".join(f"  {line}" for line in pipeline.repairs), flush=True)
-    print(f"wrote {args.out}/manifest.parquet and shards in {args.out}/shards; drawing the report's figures", flush=True)
-    pipeline.write_figures()  # after the summary: the figures are the slow part of the report
+
+    def print_summary(stats) -> None:  # before the report's figures, the slow part of the report
+        print(format_summary(report_stats(stats)))
+        if pipeline.repairs:
+            print(f"\nfound damaged and repaired ({len(pipeline.repairs)}):")
+            print("\n".join(f"  {line}" for line in pipeline.repairs))
+        print(f"wrote {args.out}/manifest.parquet and shards in {args.out}/shards; drawing the report's figures",
+              flush=True)
+
+    pipeline.run(specs, on_written=print_summary)
     print(f"report in {args.out}/report")
     return 0
 

@@ -29,6 +29,7 @@ import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -36,7 +37,7 @@ from tqdm import tqdm
 from rap_model.seeding import rng
 
 from . import __version__
-from .archive import ArchiveError, ShardWriter, read_manifest, write_manifest
+from .archive import ArchiveError, SampleReader, ShardWriter, read_manifest, write_manifest
 from .archive.manifest import known_shards
 from .archive.shards import scan_completed
 from .config import KINDS, CurateConfig
@@ -119,9 +120,11 @@ class CurationPipeline:
             self.warn(f"{path}: {reason}; moved to {target}, its samples are curated again")
         return records
 
-    def run(self, specs: list[SourceSpec], figures: bool = True) -> list[SequenceStats]:
-        """Curate every sequence, then write the manifest and the report over the whole output folder
-        (without its PNGs when `figures` is False: the caller draws them with write_figures())."""
+    def run(self, specs: list[SourceSpec], on_written: Callable[[list[SequenceStats]], None] | None = None
+            ) -> list[SequenceStats]:
+        """Curate every sequence, then write the manifest and the report over the whole output folder.
+        `on_written(stats)` is called once manifest and summary are written, before the report's PNGs
+        (the slow part), so that a caller shows the summary without waiting; all of it holds OUT's lock."""
         for config in self.configs.values():  # a bad descriptor (weights file) fails here, before any work
             descriptor_for(config.descriptor)
         self.out.lock()  # one writer per output folder, for the whole run
@@ -139,7 +142,7 @@ class CurationPipeline:
             except BaseException:
                 self.pool.terminate()
                 raise
-            self.write_manifest_and_report(stats, figures)
+            self.write_manifest_and_report(stats, on_written)
         finally:
             self.out.release()
         return stats
@@ -354,10 +357,11 @@ class CurationPipeline:
 
     # -- the whole folder --------------------------------------------------------------------------
 
-    def write_manifest_and_report(self, stats: list[SequenceStats], figures: bool = True) -> None:
-        """Manifest over every complete shard in the folder (earlier runs' too) and the report's summary;
-        its figures too unless `figures` is False (then write_figures() draws them later)."""
-        from .report import figure_names, write_summary
+    def write_manifest_and_report(self, stats: list[SequenceStats],
+                                  on_written: Callable[[list[SequenceStats]], None] | None = None) -> None:
+        """Manifest over every complete shard in the folder (earlier runs' too), the report's summary,
+        `on_written(stats)`, then the report's figures."""
+        from .report import figure_names, write_figures, write_summary
 
         names = (_SHARD_FILE.match(p.name) for p in self.out.shards.glob("*.tar*"))
         prefixes = sorted({m.group(1) for m in names if m is not None})
@@ -372,16 +376,10 @@ class CurationPipeline:
         write_manifest(self.out.root, records, run_info)
         samples = read_manifest(self.out.root)[0]
         write_summary(self.out.report, samples, report_stats(stats), figure_names(samples))
-        if figures:
-            self.write_figures()
-
-    def write_figures(self) -> None:
-        """The report's PNGs (curate.report.write_figures) over the folder's manifest."""
-        from .archive import SampleReader
-        from .report import write_figures
-
+        if on_written is not None:
+            on_written(stats)
         with SampleReader(self.out.root) as reader:
-            write_figures(self.out.report, read_manifest(self.out.root)[0], reader)
+            write_figures(self.out.report, samples, reader)
 
 
 _SHARD_FILE = re.compile(r"^(.+)-\d{6,}\.tar(\.json)?$")
