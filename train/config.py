@@ -66,6 +66,7 @@ class ModelSettings:
               f"unknown model {self.name!r}; available: {', '.join(MODEL_CONFIGS)}")
         known = {f.name for f in dataclasses.fields(ModelConfig)} - set(_DATA_DEFINED_MODEL_FIELDS)
         for key in self.overrides:
+            check(key != "time_sampler", f"overrides.{key}", "is flow.time_sampler's (the model records what it was trained with)")
             check(key not in _DATA_DEFINED_MODEL_FIELDS, f"overrides.{key}",
                   "is set by the data (the manifests' descriptor), model.descriptor_dim or model.name, "
                   "not by an override")

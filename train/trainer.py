@@ -126,7 +126,9 @@ class Trainer:
         torch.manual_seed(config.seed)
         descriptor = ({"descriptor_dim": 0} if config.model.descriptor_dim == 0 else
                       {"descriptor_dim": self.index.descriptor_dim, "descriptor_name": self.index.descriptor_name})
-        self.model = build_model(config.model.name, **descriptor, **config.model.overrides)
+        # The model records the time sampler it is trained with: rap-eval's loss draws times from it.
+        self.model = build_model(config.model.name, **descriptor, time_sampler=config.flow.time_sampler,
+                                 **config.model.overrides)
         self.init_info = self._init_weights(config.init_from) if config.init_from else None
         self.model.attention_backend = config.model.attention_backend
         self.model.cuda_bf16 = config.model.cuda_bf16

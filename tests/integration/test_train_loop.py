@@ -311,3 +311,13 @@ def test_a_manifests_rules_reach_the_run(curated_synthetic, tmp_path, capsys):
     assert "-> 3 per epoch (limit 3)" in out and "rotation so3, scale x U(1, 1)" in out
     epochs = [r for r in read_metrics(run / "metrics.jsonl") if r["kind"] == "epoch"]
     assert epochs and all(r["samples"] == 3 for r in epochs)
+
+
+def test_the_model_records_the_time_sampler_it_was_trained_with(curated_synthetic, tmp_path):
+    """rap-eval's loss draws times from the checkpoint's model config: it must be flow.time_sampler's."""
+    from rap_model.checkpoint import load_checkpoint
+
+    run = tmp_path / "uniform"
+    assert train_main(["--config", str(TINY), *overrides(curated_synthetic, run), "flow.time_sampler=uniform",
+                       "loop.max_steps=1"]) == 0
+    assert load_checkpoint(list_checkpoints(run / "checkpoints")[-1]).config.time_sampler == "uniform"

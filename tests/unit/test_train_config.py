@@ -58,6 +58,7 @@ def test_file_and_overrides_are_typed_and_round_trip(tmp_path):
     (["model.name=huge"], "model.name"),
     (["model.overrides={descriptor_dim: 33}"], "model.overrides.descriptor_dim"),
     (["model.overrides={width: 3}"], "model.overrides.width"),
+    (["model.overrides={time_sampler: uniform}"], "model.overrides.time_sampler"),
     (["flow.time_sampler=beta"], "flow.time_sampler"),
     (["canonical.rotation=random"], "canonical"),
     (["optim.adamw_betas=[0.9]"], "optim.adamw_betas"),
