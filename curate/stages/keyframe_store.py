@@ -31,6 +31,22 @@ class ScanFeatures:
     features: np.ndarray  # (K, D) float32
 
 
+def write_arrays(path: Path, **arrays) -> None:
+    """One `.npz` record, written atomically (a killed run leaves whole records only)."""
+    with atomic_write(path) as f:
+        np.savez(f, **arrays)
+
+
+def remove_records(directory: Path, pattern: str) -> None:
+    """Delete a folder's records matching `pattern`, then the folder if nothing else is left in it."""
+    for path in directory.glob(pattern):
+        path.unlink()
+    try:
+        directory.rmdir()
+    except OSError:
+        pass
+
+
 class KeyframeStore:
     """A folder of `.npz` records, one per keyframe (and one per scan view's features)."""
 
@@ -47,12 +63,8 @@ class KeyframeStore:
     def has(self, frame: int, what: str = "frame") -> bool:
         return self._path(frame, what).exists()
 
-    def _save(self, path: Path, **arrays) -> None:
-        with atomic_write(path) as f:
-            np.savez(f, **arrays)
-
     def put_frame(self, record: KeyframeRecord) -> None:
-        self._save(
+        write_arrays(
             self._path(record.frame, "frame"),
             pose=record.pose,
             points=record.points,
@@ -61,7 +73,7 @@ class KeyframeStore:
         )
 
     def put_scan_features(self, frame: int, feats: ScanFeatures) -> None:
-        self._save(self._path(frame, "scan"), keypoints=feats.keypoints, features=feats.features)
+        write_arrays(self._path(frame, "scan"), keypoints=feats.keypoints, features=feats.features)
 
     def frame(self, frame: int) -> KeyframeRecord:
         with np.load(self._path(frame, "frame")) as z:
@@ -85,9 +97,4 @@ class KeyframeStore:
         return hit
 
     def remove(self) -> None:
-        for path in self.directory.glob("*.npz"):
-            path.unlink()
-        try:
-            self.directory.rmdir()
-        except OSError:
-            pass
+        remove_records(self.directory, "*.npz")

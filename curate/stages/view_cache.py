@@ -16,9 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rap_model.atomic_io import atomic_write
-
-from .keyframe_store import ScanFeatures
+from .keyframe_store import ScanFeatures, remove_records, write_arrays
 
 
 def view_address(frames: list[int], reference: int) -> str:
@@ -45,13 +43,7 @@ class ViewCache:
 
     def put(self, address: str, feats: ScanFeatures) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
-        with atomic_write(self._path(address)) as f:
-            np.savez(f, keypoints=feats.keypoints, features=feats.features)
+        write_arrays(self._path(address), keypoints=feats.keypoints, features=feats.features)
 
     def remove(self) -> None:
-        for path in self.directory.glob("view-*.npz"):
-            path.unlink()
-        try:
-            self.directory.rmdir()
-        except OSError:
-            pass
+        remove_records(self.directory, "view-*.npz")
