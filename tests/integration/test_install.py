@@ -62,3 +62,23 @@ def test_every_import_is_declared(shared_root):
                             text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "not declared" not in result.stdout
+
+
+def test_a_built_wheel_carries_the_presets_and_the_default_weights(tmp_path):
+    """A non-editable install (the wheel) must find the dataset presets, the benchmark test scenes
+    and MiniSpinNet's packaged weights: the wheel is unpacked and imported from alone."""
+    import zipfile
+
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                            "-w", str(tmp_path / "dist"), str(REPO)], capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stderr
+    (wheel,) = (tmp_path / "dist").glob("rap_train-*.whl")
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    code = ("import curate.config as c, rap_model.features.minispinnet as m; "
+            "assert str(c.__file__).startswith(sys.argv[1]), c.__file__; "
+            "assert 'kitti' in c.load_presets() and c.benchmark_test_scenes('kitti'); "
+            "assert m.PACKAGED_WEIGHTS.is_file() and str(m.PACKAGED_WEIGHTS).startswith(sys.argv[1])")
+    result = subprocess.run([sys.executable, "-c", "import sys; " + code, str(site)], cwd=tmp_path,
+                            env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(site)}, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
