@@ -10,7 +10,8 @@
   is reseeded from (seed, sample key, pair) before each RANSAC, so a run is reproducible.
 
 The points registered are the views' dense clouds when the sample stores them (curate
-`output.store_dense`), else their keypoints.
+`output.store_dense`), else their keypoints. `FpfhRansacConfig` is the `baseline` section of
+rap-eval's config (`--set baseline.KEY=VALUE`).
 """
 
 from __future__ import annotations
@@ -23,35 +24,43 @@ from curate.archive import Sample
 from rap_model import seeding
 from rap_model.registration import adaptive_voxel_size
 
+from .correspondences import view_points
+from .errors import check
+
 _RANSAC_STREAM = 0x52414E53
 
 
 @dataclass(frozen=True)
 class FpfhRansacConfig:
-    """Parameters in units of the voxel size v (the open3d tutorial's choices)."""
+    """Radii and distances in units of the voxel size v (the open3d tutorial's choices)."""
 
-    voxel_size: float | None = None  # v in metres; None: 2x the adaptive v_d of rap_model.registration
-    normal_radius: float = 2.0  # x v
-    feature_radius: float = 5.0  # x v
-    ransac_distance: float = 1.5  # x v
-    icp_distance: float = 1.0  # x v
-    max_iteration: int = 100_000
-    confidence: float = 0.999
+    voxel_size: float | None = None  # v in metres; None: voxel_factor x the adaptive v_d of rap_model.registration
+    voxel_factor: float = 2.0  # v = this x the adaptive v_d, when voxel_size is None
+    normal_radius: float = 2.0  # x v: normal estimation
+    normal_max_nn: int = 30
+    feature_radius: float = 5.0  # x v: FPFH
+    feature_max_nn: int = 100
+    ransac_distance: float = 1.5  # x v: inlier distance of RANSAC and of its distance checker
+    ransac_n: int = 3  # correspondences per RANSAC hypothesis
+    edge_length_check: float = 0.9  # CorrespondenceCheckerBasedOnEdgeLength's similarity threshold
+    max_iteration: int = 100_000  # RANSAC iterations at most
+    confidence: float = 0.999  # RANSAC stops once this sure of its best hypothesis
+    icp_distance: float = 1.0  # x v: point-to-plane ICP correspondence distance
+    icp_max_iteration: int = 30  # open3d's default
 
     def __post_init__(self):
-        if self.voxel_size is not None and not self.voxel_size > 0:
-            raise ValueError(f"voxel_size must be positive or None, got {self.voxel_size}")
-        if self.max_iteration < 1 or not 0 < self.confidence < 1:
-            raise ValueError("max_iteration must be >= 1 and confidence in (0, 1)")
+        check(self.voxel_size is None or self.voxel_size > 0, "voxel_size", f"must be positive or null, got {self.voxel_size}")
+        for key in ("voxel_factor", "normal_radius", "feature_radius", "ransac_distance", "icp_distance"):
+            check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
+        for key in ("normal_max_nn", "feature_max_nn", "max_iteration", "icp_max_iteration"):
+            check(getattr(self, key) >= 1, key, f"must be at least 1, got {getattr(self, key)}")
+        check(self.ransac_n >= 3, "ransac_n", f"must be at least 3 (a rigid pose), got {self.ransac_n}")
+        check(0 < self.edge_length_check < 1, "edge_length_check", f"must be in (0, 1), got {self.edge_length_check}")
+        check(0 < self.confidence < 1, "confidence", f"must be in (0, 1), got {self.confidence}")
 
 
 def identity_poses(sample: Sample) -> np.ndarray:
     return np.tile(np.eye(4), (sample.n_views, 1, 1))
-
-
-def registered_points(sample: Sample) -> list[np.ndarray]:
-    """The points the baseline registers: dense views when stored, else keypoints."""
-    return [view.dense if view.dense is not None and len(view.dense) else view.keypoints for view in sample.views()]
 
 
 def fpfh_ransac_poses(sample: Sample, config: FpfhRansacConfig = FpfhRansacConfig(), seed: int = 0) -> np.ndarray:
@@ -65,8 +74,8 @@ def fpfh_ransac_poses(sample: Sample, config: FpfhRansacConfig = FpfhRansacConfi
 def _fpfh_ransac_poses(sample: Sample, config: FpfhRansacConfig, seed: int) -> np.ndarray:
     import open3d as o3d
 
-    clouds = registered_points(sample)
-    voxel = config.voxel_size if config.voxel_size is not None else 2.0 * adaptive_voxel_size(clouds)
+    clouds = view_points(sample)
+    voxel = config.voxel_size if config.voxel_size is not None else config.voxel_factor * adaptive_voxel_size(clouds)
     prepared = [_prepare(points, voxel, config) for points in clouds]
     n = len(prepared)
     transforms: dict[tuple[int, int], np.ndarray] = {}
@@ -85,10 +94,11 @@ def _prepare(points: np.ndarray, voxel: float, config: FpfhRansacConfig):
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     cloud = cloud.voxel_down_sample(voxel)
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius * voxel, max_nn=30))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius * voxel,
+                                                                max_nn=config.normal_max_nn))
     cloud.orient_normals_towards_camera_location(np.zeros(3))  # the view's origin: its sensor
     feature = o3d.pipelines.registration.compute_fpfh_feature(
-        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius * voxel, max_nn=100))
+        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius * voxel, max_nn=config.feature_max_nn))
     return cloud, feature
 
 
@@ -102,11 +112,13 @@ def _register_pair(source, target, voxel: float, config: FpfhRansacConfig) -> tu
     distance = config.ransac_distance * voxel
     coarse = reg.registration_ransac_based_on_feature_matching(
         source[0], target[0], source[1], target[1], False, distance,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
+        reg.TransformationEstimationPointToPoint(False), config.ransac_n,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(config.edge_length_check),
+         reg.CorrespondenceCheckerBasedOnDistance(distance)],
         reg.RANSACConvergenceCriteria(config.max_iteration, config.confidence))
     fine = reg.registration_icp(source[0], target[0], config.icp_distance * voxel, coarse.transformation,
-                                reg.TransformationEstimationPointToPlane())
+                                reg.TransformationEstimationPointToPlane(),
+                                reg.ICPConvergenceCriteria(max_iteration=config.icp_max_iteration))
     return np.asarray(fine.transformation, dtype=np.float64), float(fine.fitness)
 
 

@@ -4,6 +4,7 @@
     rap-export CHECKPOINT --format native|rap --out PATH [--ema | --no-ema]
     rap-eval MODEL --manifest DIR [--split val] [--samples N] [--steps K] [--generations G]
     rap-eval [MODEL] --manifest DIR --protocol paper [--method rap|fpfh-ransac|identity ...] [--out DIR]
+             [--config FILE] [--set KEY=VALUE ...]
 
 rap-train
   --config FILE   YAML config (train.config; configs/tiny.yaml and configs/rap_10.yaml are examples);
@@ -40,7 +41,9 @@ rap-eval
   per benchmark with its criterion (train.protocols), multi-view edge and graph success and
   sparse-view (3 <= N <= 12) RE / TE / Chamfer per dataset; writes eval.json, eval.md and ecdf.png
   (ECDF of RE and normalized TE) to --out. --assign DATASET=BENCHMARK scores another dataset's
-  pairs by a benchmark's criterion (e.g. synthetic=KITTI).
+  pairs by a benchmark's criterion (e.g. synthetic=KITTI). --config FILE (YAML) and --set KEY=VALUE
+  set train.evaluate.EvalConfig: baseline.* (the fpfh-ransac parameters) and protocol.* (the
+  3DMatch correspondence and overlap radii); eval.json records them with the software version.
 
 Exit codes (all commands): 0 done; 2 bad config, data, checkpoint, launch environment or command
 line (one line on stderr: the project's bad-input errors, `_BAD_INPUT`); 4 stopped after
@@ -185,6 +188,10 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    help="paper protocol: score DATASET's pairs by BENCHMARK's criterion (e.g. synthetic=KITTI)")
     p.add_argument("--out", type=Path, default=Path("rap-eval"),
                    help="paper protocol: folder for eval.json, eval.md and ecdf.png (default ./rap-eval)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="paper protocol: YAML file of baseline.* and protocol.* keys (train.evaluate.EvalConfig)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="paper protocol: a config override, e.g. baseline.voxel_size=0.05 (repeatable)")
     return p
 
 
@@ -210,6 +217,8 @@ def evaluate_main(argv: list[str] | None = None) -> int:
 def _evaluate(args) -> int:
     if args.protocol == "paper":
         return _evaluate_paper(args)
+    if args.config is not None or args.overrides:
+        raise TrainDataError("rap-eval: --config and --set configure --protocol paper only")
     if args.model is None:
         raise TrainDataError("rap-eval: the validation protocol needs a MODEL")
     from rap_model.canonical import CanonicalConfig
@@ -251,7 +260,7 @@ def _evaluate_paper(args) -> int:
 
     from .distributed import init_distributed
     from .eval_report import markdown, plot_ecdf, summarize, write_report
-    from .evaluate import evaluate_method, load_eval_samples
+    from .evaluate import evaluate_method, load_eval_config, load_eval_samples
     from .protocols import parse_assignments
 
     methods = args.method or (["rap", "fpfh-ransac"] if args.model is not None else ["fpfh-ransac"])
@@ -261,8 +270,10 @@ def _evaluate_paper(args) -> int:
         assign = parse_assignments(args.assign)
     except ValueError as error:
         raise TrainDataError(str(error)) from None
+    config = load_eval_config(args.config, args.overrides)
     samples = load_eval_samples(args.manifest, args.split, args.samples)
-    options = {"seed": args.seed, "max_tokens": args.max_tokens,
+    options = {"seed": args.seed, "max_tokens": args.max_tokens, "baseline": config.baseline,
+               "protocol": config.protocol,
                "sampler": SamplerConfig(steps=args.steps, n_generations=args.generations,
                                         rigidity_forcing=not args.no_rigidity_forcing)}
     if "rap" in methods:
@@ -274,7 +285,7 @@ def _evaluate_paper(args) -> int:
         options["model"] = model.to(options["dist"].device)
     results = [evaluate_method(method, samples, assign, **options) for method in methods]
     summaries = [summarize(result) for result in results]
-    json_path, md_path = write_report(summaries, args.out)
+    json_path, md_path = write_report(summaries, args.out, config)
     png = plot_ecdf(results, args.out / "ecdf.png")
     print(f"rap-eval: {len(samples)} {args.split} samples of {', '.join(map(str, args.manifest))}; "
           f"{', '.join(methods)}")

@@ -7,15 +7,17 @@ RE, TE and Chamfer distance per dataset (the supplement's multi-view table).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from rap_model import __version__
 from rap_model.atomic_io import write_atomic
 
-from .evaluate import MethodResult
+from .evaluate import EvalConfig, MethodResult
 from .protocols import PAIRWISE_CRITERIA, SampleScore
 
 
@@ -117,11 +119,13 @@ def plot_ecdf(results: Sequence[MethodResult], path: Path) -> Path:
     return path
 
 
-def write_report(summaries: Sequence[dict], out_dir: Path) -> tuple[Path, Path]:
-    """eval.json and eval.md in out_dir."""
+def write_report(summaries: Sequence[dict], out_dir: Path, config: EvalConfig = EvalConfig()) -> tuple[Path, Path]:
+    """eval.json (the software version, the config the numbers were made with, a summary per method)
+    and eval.md in out_dir."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out_dir / "eval.json", out_dir / "eval.md"
-    write_atomic(json_path, (json.dumps(list(summaries), indent=2) + "\n").encode())
+    record = {"software_version": __version__, "config": dataclasses.asdict(config), "methods": list(summaries)}
+    write_atomic(json_path, (json.dumps(record, indent=2) + "\n").encode())
     write_atomic(md_path, markdown(summaries).encode())
     return json_path, md_path

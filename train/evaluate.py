@@ -4,12 +4,16 @@ registered by each method, scored under `train.protocols`, summarized by `train.
 Methods: "rap" (the model, with the rigidity-forcing sampler of `train.validate`), "fpfh-ransac"
 and "identity" (`train.baselines`). Every method sees the same samples, read with their dense
 views; each sample's dataset is its manifest row's `dataset` column.
+
+`EvalConfig` is rap-eval's config (a YAML `--config` file and `--set KEY=VALUE` overrides): the
+classical baseline's parameters (`baseline`, `train.baselines.FpfhRansacConfig`) and the protocol's
+radii (`protocol`, `train.protocols.ProtocolConfig`). eval.json records it.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Mapping, Sequence, get_args
 
@@ -18,14 +22,29 @@ import pyarrow.compute as pc
 
 from curate.archive import Sample, SampleReader, manifest_path, read_tables
 from rap_model.canonical import CanonicalConfig
+from rap_model.config_io import apply_overrides, build, errors_as, read_yaml_mapping
 from rap_model.sampling import SamplerConfig
 
 from .baselines import FpfhRansacConfig, fpfh_ransac_poses, identity_poses
-from .errors import TrainDataError
-from .protocols import SampleScore, score_sample
+from .errors import TrainConfigError, TrainDataError
+from .protocols import ProtocolConfig, SampleScore, score_sample
 
 Method = Literal["rap", "fpfh-ransac", "identity"]
 METHODS: tuple[str, ...] = get_args(Method)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    baseline: FpfhRansacConfig = field(default_factory=FpfhRansacConfig)
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+
+
+def load_eval_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> EvalConfig:
+    """The config of YAML file `path` (None: the defaults) with `KEY=VALUE` overrides applied;
+    TrainConfigError naming the key or file."""
+    with errors_as(TrainConfigError):
+        values = read_yaml_mapping(path) if path is not None else {}
+        return build(EvalConfig, apply_overrides(values, list(overrides)))
 
 
 @dataclass(frozen=True)
@@ -88,9 +107,9 @@ def estimate_poses(method: str, samples: Sequence[EvalSample], *, model=None, sa
     return poses, time.perf_counter() - start
 
 
-def evaluate_method(method: str, samples: Sequence[EvalSample], assign: Mapping[str, str] | None = None,
-                    **kwargs) -> MethodResult:
+def evaluate_method(method: str, samples: Sequence[EvalSample], assign: Mapping[str, str] | None = None, *,
+                    protocol: ProtocolConfig = ProtocolConfig(), **kwargs) -> MethodResult:
     """Register `samples` with `method` (kwargs: `estimate_poses`'s) and score each under the protocols."""
     poses, seconds = estimate_poses(method, samples, **kwargs)
-    scores = [score_sample(s.sample, s.dataset, p, assign) for s, p in zip(samples, poses)]
+    scores = [score_sample(s.sample, s.dataset, p, assign, protocol) for s, p in zip(samples, poses)]
     return MethodResult(method, scores, seconds)

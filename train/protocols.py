@@ -9,12 +9,12 @@ benchmark's criterion:
     NSS                  TE < 0.2 m and RE < 10 deg
     ETH, KITTI           TE < 2 m and RE < 5 deg
 
-3DMatch and 3DLoMatch are one dataset split by the pair's overlap (3DMatch pairs overlap by more
-than 30 %, 3DLoMatch pairs by 10-30 %). The manifest's overlap is curation's voxel IoU, which runs
-below the benchmarks' point-overlap ratio, so the split is an approximation of the official pair
-lists. The correspondence RMSE is taken over all keypoints of the second view, mapped by the
-estimated and by the true relative pose (3DMatch's RMSE is over the true correspondences of the
-overlap).
+3DMatch and 3DLoMatch are one dataset split by the pair's overlap: 3DMatch pairs overlap by more
+than 30 %, 3DLoMatch pairs by 10-30 %. Their measure is the correspondence RMSE over the pair's
+ground-truth correspondences (`train.correspondences`). The overlap that splits them is Predator's
+point overlap ratio under the true pose, not curation's voxel IoU. Both are computed on the
+sample's stored points (dense views where curated with `output.store_dense`), so the split follows
+the benchmark's definition, though not its official pair lists. `ProtocolConfig` holds the two radii.
 
 Multi-view (every sample with a valid edge): edge and graph success at 15 deg / 2.5 % of the
 ground-truth registered cloud's longest axis (`rap_model.metrics`), and for the sparse-view protocol
@@ -33,8 +33,23 @@ from curate.archive import Sample
 from rap_model.geometry import invert_transform
 from rap_model.metrics import DEFAULT_THRESHOLDS, evaluate_multiview
 
+from .correspondences import correspondence_rmse, pair_geometry, view_points
+from .errors import check
+
 Measure = Literal["pose", "rmse"]  # TE and RE thresholds, or a correspondence-RMSE threshold
 SPARSE_VIEWS = (3, 12)  # the supplement's sparse-view protocol: 3 <= N <= 12
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """The `protocol` section of rap-eval's config: the radii of the 3DMatch / 3DLoMatch protocol."""
+
+    correspondence_radius: float = 0.05  # m: a true correspondence (RAP's evaluator: 5 cm)
+    overlap_radius: float = 0.03  # m: the overlap ratio's neighbour distance (Predator's cal_overlap.py)
+
+    def __post_init__(self):
+        for key in ("correspondence_radius", "overlap_radius"):
+            check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
 
 
 @dataclass(frozen=True)
@@ -110,6 +125,13 @@ def criterion_for(dataset: str, overlap: float, assign: Mapping[str, str] | None
     return None
 
 
+def measures(dataset: str, assign: Mapping[str, str] | None = None) -> set[str]:
+    """The measures ("pose", "rmse") of the benchmarks that may score a pair of `dataset`."""
+    if assign and dataset in assign:
+        return {BENCHMARKS[assign[dataset].lower()].measure}
+    return {c.measure for c in PAIRWISE_CRITERIA if dataset in c.datasets}
+
+
 @dataclass(frozen=True)
 class SampleScore:
     """One registered sample under every protocol that applies to it."""
@@ -124,41 +146,48 @@ class SampleScore:
     chamfer: float  # metres, after global alignment
     benchmark: str | None = None  # two-view samples a pairwise benchmark covers
     pairwise_success: bool | None = None
-    rmse: float | None = None  # two-view samples: correspondence RMSE of the second view
+    rmse: float | None = None  # RMSE-scored pairs: correspondence RMSE [m] (inf without correspondences)
+    correspondences: int | None = None  # RMSE-scored pairs: source points with a true correspondence
+    pair_overlap: float | None = None  # two-view samples: the overlap the benchmark was chosen by
 
     @property
     def sparse_view(self) -> bool:
         return SPARSE_VIEWS[0] <= self.n_views <= SPARSE_VIEWS[1]
 
 
-def pair_rmse(points: np.ndarray, relative_gt: np.ndarray, relative_est: np.ndarray) -> float:
-    """RMS distance between points (M, 3) mapped by the true and by the estimated transform (4, 4)."""
-    points = np.asarray(points, dtype=np.float64)
-    gt = points @ relative_gt[:3, :3].T + relative_gt[:3, 3]
-    est = points @ relative_est[:3, :3].T + relative_est[:3, 3]
-    return float(np.sqrt(np.mean(np.sum((gt - est) ** 2, axis=1))))
-
-
-def score_sample(sample: Sample, dataset: str, poses_est: np.ndarray,
-                 assign: Mapping[str, str] | None = None) -> SampleScore:
+def score_sample(sample: Sample, dataset: str, poses_est: np.ndarray, assign: Mapping[str, str] | None = None,
+                 protocol: ProtocolConfig = ProtocolConfig()) -> SampleScore:
     """Score estimated poses (N, 4, 4), world-from-view in any global frame, of `sample` (from `dataset`)."""
     keypoints = [view.keypoints for view in sample.views()]
     overlap = np.asarray(sample.meta["overlap"], dtype=np.float64)
     metrics = evaluate_multiview(keypoints, sample.poses, poses_est, overlap)
     success = ((metrics.rotation_error_deg < DEFAULT_THRESHOLDS.rotation_deg)
                & (metrics.normalized_translation_error < DEFAULT_THRESHOLDS.translation_ratio))
-    benchmark = pairwise_success = rmse = None
-    if sample.n_views == 2:
-        pair_overlap = float(max(overlap[0, 1], overlap[1, 0]))
-        criterion = criterion_for(dataset, pair_overlap, assign)
-        if criterion is not None:
-            poses_gt = np.asarray(sample.poses, dtype=np.float64)
-            poses_est = np.asarray(poses_est, dtype=np.float64)
-            rmse = pair_rmse(keypoints[1], invert_transform(poses_gt[0]) @ poses_gt[1],
-                             invert_transform(poses_est[0]) @ poses_est[1])
-            benchmark = criterion.benchmark
-            pairwise_success = criterion.success(float(metrics.rotation_error_deg[0]),
-                                                 float(metrics.translation_error[0]), rmse)
+    pairwise = _score_pair(sample, dataset, poses_est, overlap, metrics, assign, protocol) if sample.n_views == 2 else {}
     return SampleScore(sample.key, dataset, sample.n_views, metrics.rotation_error_deg, metrics.translation_error,
-                       metrics.normalized_translation_error, success, metrics.chamfer_distance, benchmark,
-                       pairwise_success, rmse)
+                       metrics.normalized_translation_error, success, metrics.chamfer_distance, **pairwise)
+
+
+def _score_pair(sample: Sample, dataset: str, poses_est: np.ndarray, overlap: np.ndarray, metrics,
+                assign: Mapping[str, str] | None, protocol: ProtocolConfig) -> dict:
+    """The pairwise fields of a two-view sample's score: view 1 is the source, view 0 the target."""
+    poses_gt = np.asarray(sample.poses, dtype=np.float64)
+    poses_est = np.asarray(poses_est, dtype=np.float64)
+    relative_gt = invert_transform(poses_gt[0]) @ poses_gt[1]
+    geometry = None
+    pair_overlap = float(max(overlap[0, 1], overlap[1, 0]))  # curation's voxel IoU, for pose criteria
+    if "rmse" in measures(dataset, assign):
+        target, source = view_points(sample)
+        geometry = pair_geometry(source, target, relative_gt, protocol.correspondence_radius, protocol.overlap_radius)
+        pair_overlap = geometry.overlap
+    out: dict = {"pair_overlap": pair_overlap}
+    criterion = criterion_for(dataset, pair_overlap, assign)
+    if criterion is None:
+        return out
+    rmse = None
+    if criterion.measure == "rmse":
+        rmse = correspondence_rmse(geometry.correspondences, relative_gt, invert_transform(poses_est[0]) @ poses_est[1])
+        out["correspondences"] = len(geometry.correspondences)
+    out.update(benchmark=criterion.benchmark, rmse=rmse, pairwise_success=criterion.success(
+        float(metrics.rotation_error_deg[0]), float(metrics.translation_error[0]), rmse))
+    return out

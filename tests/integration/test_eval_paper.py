@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from rap_model import __version__
 from train.cli import evaluate_main, export_main, train_main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -33,10 +34,15 @@ def run_eval(model, manifest, out, *extra) -> int:
 
 def test_paper_protocol_tables_for_the_model_and_the_baselines(tiny_model, curated_synthetic, tmp_path, capsys):
     methods = ["--method", "rap", "--method", "fpfh-ransac", "--method", "identity"]
-    assert run_eval(tiny_model, curated_synthetic, tmp_path / "a", *methods, "--assign", "synthetic=KITTI") == 0
+    settings = ["--set", "baseline.voxel_factor=2.5", "--set", "baseline.max_iteration=20000"]
+    assert run_eval(tiny_model, curated_synthetic, tmp_path / "a", *methods, "--assign", "synthetic=KITTI",
+                    *settings) == 0
     printed = capsys.readouterr().out
     assert "Multi-view registration success" in printed and "| fpfh-ransac | synthetic |" in printed
-    summaries = json.loads((tmp_path / "a" / "eval.json").read_text())
+    record = json.loads((tmp_path / "a" / "eval.json").read_text())
+    assert record["software_version"] == __version__
+    assert record["config"]["baseline"]["voxel_factor"] == 2.5 and record["config"]["baseline"]["max_iteration"] == 20000
+    summaries = record["methods"]
     assert [s["method"] for s in summaries] == ["rap", "fpfh-ransac", "identity"]
     for summary in summaries:
         assert summary["samples"] == 3 and set(summary["multiview"]) == {"synthetic"}
@@ -46,8 +52,9 @@ def test_paper_protocol_tables_for_the_model_and_the_baselines(tiny_model, curat
     assert (tmp_path / "a" / "ecdf.png").stat().st_size > 0
 
     # Same samples, seeds and model: the same numbers (registration times aside).
-    assert run_eval(tiny_model, curated_synthetic, tmp_path / "b", *methods, "--assign", "synthetic=KITTI") == 0
-    again = json.loads((tmp_path / "b" / "eval.json").read_text())
+    assert run_eval(tiny_model, curated_synthetic, tmp_path / "b", *methods, "--assign", "synthetic=KITTI",
+                    *settings) == 0
+    again = json.loads((tmp_path / "b" / "eval.json").read_text())["methods"]
     for first, second in zip(summaries, again):
         first.pop("seconds"), second.pop("seconds")
         assert first == second
@@ -60,3 +67,7 @@ def test_paper_protocol_bad_input(tiny_model, curated_synthetic, tmp_path, capsy
     assert "synthetic=Mars" in capsys.readouterr().err
     assert run_eval(tiny_model, tmp_path / "missing", tmp_path) == 2
     assert "missing" in capsys.readouterr().err
+    assert run_eval(None, curated_synthetic, tmp_path, "--method", "identity", "--set", "baseline.ransac_n=2") == 2
+    assert "config key baseline.ransac_n: must be at least 3" in capsys.readouterr().err
+    assert evaluate_main([str(tiny_model), "--manifest", str(curated_synthetic), "--set", "baseline.ransac_n=4"]) == 2
+    assert "--protocol paper only" in capsys.readouterr().err

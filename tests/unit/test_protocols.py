@@ -10,9 +10,12 @@ import pytest
 
 from curate.archive import Sample
 from rap_model.geometry import make_transform
+from rap_model import __version__
+from train.baselines import FpfhRansacConfig
 from train.eval_report import ecdf, markdown, summarize, write_report
-from train.evaluate import MethodResult
-from train.protocols import (BENCHMARKS, PAIRWISE_CRITERIA, PairwiseCriterion, criterion_for, pair_rmse,
+from train.evaluate import MethodResult, load_eval_config
+from train.correspondences import correspondence_rmse
+from train.protocols import (BENCHMARKS, PAIRWISE_CRITERIA, PairwiseCriterion, ProtocolConfig, criterion_for,
                              parse_assignments, score_sample)
 
 
@@ -59,17 +62,102 @@ def test_pose_criteria_on_constructed_errors(criterion):
         assert score.pairwise_success is expected, (te, re)
 
 
-@pytest.mark.parametrize("overlap, benchmark", [(0.5, "3DMatch"), (0.2, "3DLoMatch")])
-def test_rmse_criterion_splits_3dmatch_by_overlap(overlap, benchmark):
-    sample = make_sample(overlap=overlap)
+def strip(x0: float, length: float, spacing: float = 0.04) -> np.ndarray:
+    """Points of the plane z = 0 on a grid over [x0, x0 + length) x [0, 1) m."""
+    xs, ys = np.meshgrid(np.arange(x0, x0 + length - 1e-9, spacing), np.arange(0.0, 1.0 - 1e-9, spacing))
+    return np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+
+
+def make_geometric_pair(target_world: np.ndarray, source_world: np.ndarray, voxel_iou: float = 0.5) -> Sample:
+    """A two-view sample of these world points: view 0 (target) at the identity, view 1 (source) at a
+    turned and shifted pose, each view's points stored in its own frame."""
+    pose = make_transform(rotation_z(30.0), np.array([0.4, -0.2, 0.1]))
+    source = (source_world - pose[:3, 3]) @ pose[:3, :3]  # inv(pose) applied
+    keypoints = np.concatenate([target_world, source]).astype(np.float32)
+    return Sample(key="pair", meta={"overlap": [[1.0, voxel_iou], [voxel_iou, 1.0]]},
+                  poses=np.stack([np.eye(4), pose]), view_sizes=np.array([len(target_world), len(source)], np.int32),
+                  keypoints=keypoints, features=np.zeros((len(keypoints), 33), np.float32))
+
+
+def about(point, degrees: float, axis: int = 2) -> np.ndarray:
+    """A rotation by `degrees` about the line through `point` along coordinate axis `axis` (world frame)."""
+    turn = np.roll(np.roll(rotation_z(degrees), axis - 2, axis=0), axis - 2, axis=1)
+    return make_transform(turn, np.asarray(point) - turn @ np.asarray(point))
+
+
+@pytest.mark.parametrize("shared, benchmark", [(0.6, "3DMatch"), (0.2, "3DLoMatch"), (0.05, None)])
+def test_3dmatch_split_follows_the_point_overlap_not_the_voxel_iou(shared, benchmark):
+    # Two 2 m strips sharing `shared` of their length: the point overlap ratio is `shared`, whatever the
+    # voxel IoU curation recorded (0.9 here, which alone would make every pair a 3DMatch one).
+    target, source = strip(0.0, 2.0), strip(2.0 * (1 - shared), 2.0)
+    sample = make_geometric_pair(target, source, voxel_iou=0.9)
+    score = score_sample(sample, "3dmatch", sample.poses)
+    assert score.pair_overlap == pytest.approx(shared, abs=0.02)
+    assert score.benchmark == benchmark
+    if benchmark is not None:
+        assert score.rmse == pytest.approx(0.0, abs=1e-5) and score.pairwise_success is True
+        # Correspondences: the source points within 5 cm of the target, i.e. up to 5 cm past its last column.
+        assert score.correspondences == np.sum(source[:, 0] <= target[:, 0].max() + 0.05 + 1e-9)
+
+
+def test_rmse_counts_the_true_correspondences_only():
+    # The source covers the overlap (x in [0, 1)) and a long part beyond the target (x in [1, 8)); half the
+    # target overlaps (the larger direction's share, so a 3DMatch pair). A
+    # rotation about the overlap's centre moves the overlap little and the far part much: the benchmark's
+    # RMSE (over the overlap) passes it; the RMSE over every source point would fail it.
+    target_world, source_world = strip(-1.0, 2.0), strip(0.0, 8.0)
+    sample = make_geometric_pair(target_world, source_world)
+    overlap_centre = np.array([0.5, 0.48, 0.0])
+    for degrees, expected in ((15.0, True), (40.0, False)):
+        poses = sample.poses.copy()
+        poses[1] = about(overlap_centre, degrees) @ poses[1]
+        score = score_sample(sample, "3dmatch", poses)
+        overlap = source_world[source_world[:, 0] <= target_world[:, 0].max() + 0.04 + 1e-9]  # 5 cm radius
+        est = about(overlap_centre, degrees)
+        expected_rmse = correspondence_rmse(overlap, np.eye(4), est)
+        all_points_rmse = correspondence_rmse(source_world, np.eye(4), est)
+        assert score.benchmark == "3DMatch" and score.rmse == pytest.approx(expected_rmse, rel=0.02)
+        assert all_points_rmse > 0.2 and score.pairwise_success is expected, (score.rmse, all_points_rmse)
+    # The opposite case: an error about the far end moves the overlap by more than the far part's share hides.
+    poses = sample.poses.copy()
+    poses[1] = about([7.5, 0.5, 0.0], 2.0) @ poses[1]
+    score = score_sample(sample, "3dmatch", poses)
+    assert correspondence_rmse(source_world, np.eye(4), about([7.5, 0.5, 0.0], 2.0)) < 0.2
+    assert score.rmse > 0.2 and score.pairwise_success is False
+
+
+def test_rmse_criterion_on_translations_and_rotations():
+    sample = make_geometric_pair(strip(0.0, 2.0), strip(0.8, 2.0))
     for shift, expected in ((0.19, True), (0.21, False)):
         # A pure translation error moves every point by it: the RMSE equals the shift.
         score = score_sample(sample, "3dmatch", perturbed(sample, 1, 0.0, (0.0, shift, 0.0)))
-        assert score.benchmark == benchmark and score.rmse == pytest.approx(shift)
+        assert score.benchmark == "3DMatch" and score.rmse == pytest.approx(shift)
         assert score.pairwise_success is expected
-    # A rotation of 5 degrees with TE 0 still moves the points: RMSE, not TE, decides.
-    score = score_sample(sample, "3dmatch", perturbed(sample, 1, 5.0))
-    assert score.te[0] == pytest.approx(0.0, abs=1e-9) and score.rmse > 0.2 and score.pairwise_success is False
+    # A rotation of 10 degrees about the source view's origin with TE 0 still moves the overlap: RMSE, not TE, decides.
+    score = score_sample(sample, "3dmatch", perturbed(sample, 1, 10.0))
+    assert score.te[0] == pytest.approx(0.0, abs=1e-6) and score.rmse > 0.2 and score.pairwise_success is False
+
+
+def test_a_pair_without_true_correspondences_fails_an_assigned_rmse_benchmark():
+    sample = make_geometric_pair(strip(0.0, 1.0), strip(3.0, 1.0))  # disjoint
+    score = score_sample(sample, "rgbd", sample.poses, {"rgbd": "3DMatch"})
+    assert score.benchmark == "3DMatch" and score.correspondences == 0 and score.pair_overlap == 0.0
+    assert score.rmse == float("inf") and score.pairwise_success is False
+
+
+def test_protocol_radii_decide_the_correspondences():
+    # Source points 4 cm from the target's plane: correspondences at the 5 cm default, none at 3 cm.
+    sample = make_geometric_pair(strip(0.0, 1.0), strip(0.0, 1.0) + [0.0, 0.0, 0.04])
+    assert score_sample(sample, "rgbd", sample.poses, {"rgbd": "3DMatch"}).correspondences == len(strip(0.0, 1.0))
+    tight = ProtocolConfig(correspondence_radius=0.03)
+    assert score_sample(sample, "rgbd", sample.poses, {"rgbd": "3DMatch"}, tight).correspondences == 0
+    # The overlap ratio has its own radius: 3 cm sees no overlap, 5 cm sees all of it.
+    assert score_sample(sample, "3dmatch", sample.poses).benchmark is None
+    wide = ProtocolConfig(overlap_radius=0.05)
+    assert score_sample(sample, "3dmatch", sample.poses, protocol=wide).pair_overlap == 1.0
+    for key in ("correspondence_radius", "overlap_radius"):
+        with pytest.raises(ValueError, match=key):
+            ProtocolConfig(**{key: 0.0})
 
 
 def test_criterion_lookup_and_assignment():
@@ -103,10 +191,11 @@ def test_inconsistent_criteria_are_refused():
         PairwiseCriterion("X", ("x",), "rmse", max_rmse=0.2, overlap=(0.5, 0.3))
 
 
-def test_pair_rmse_of_a_rotation():
+def test_correspondence_rmse_of_a_rotation():
     points = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
     turned = make_transform(rotation_z(90.0), np.zeros(3))
-    assert pair_rmse(points, np.eye(4), turned) == pytest.approx(np.sqrt(2.0))
+    assert correspondence_rmse(points, np.eye(4), turned) == pytest.approx(np.sqrt(2.0))
+    assert correspondence_rmse(np.zeros((0, 3)), np.eye(4), turned) == float("inf")
 
 
 def test_multiview_scores_and_sparse_view():
@@ -135,8 +224,13 @@ def test_summary_tables_and_report(tmp_path):
     assert list(summary["sparse_view"]) == ["synthetic"]  # two-view samples are not sparse-view ones
     text = markdown([summary])
     assert "| Method | KITTI | Avg. |" in text and "| m | 50.00 | 50.00 |" in text and "| m | synthetic | 100.00" in text
-    json_path, md_path = write_report([summary], tmp_path)
-    assert json.loads(json_path.read_text())[0]["pairwise"]["KITTI"]["samples"] == 2
+    config = load_eval_config(None, ["baseline.voxel_size=0.05", "protocol.correspondence_radius=0.04"])
+    json_path, md_path = write_report([summary], tmp_path, config)
+    record = json.loads(json_path.read_text())
+    assert record["methods"][0]["pairwise"]["KITTI"]["samples"] == 2
+    assert record["software_version"] == __version__
+    assert record["config"]["baseline"]["voxel_size"] == 0.05 and record["config"]["protocol"]["correspondence_radius"] == 0.04
+    assert record["config"]["baseline"]["max_iteration"] == FpfhRansacConfig().max_iteration
     assert md_path.read_text() == text
 
 
