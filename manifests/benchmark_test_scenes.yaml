@@ -27,6 +27,6 @@ kitti:
   reference: "https://github.com/andyzeng/3dmatch-toolbox#geometric-registration-benchmark"
 eth:
   benchmark: "ETH (PRS TLS) generalization benchmark of PerfectMatch / SpinNet / BUFFER"
-  datasets: [folder]
+  datasets: [eth, folder]
   scenes: [gazebo_summer, gazebo_winter, wood_autumn, wood_summer]
   reference: "https://github.com/zgojcic/3DSmoothNet#eth-dataset"

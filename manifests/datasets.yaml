@@ -271,6 +271,27 @@ modelnet40:
     source: modelnet
     poses_file: "none: each view's pose is the random rotation its points were turned by"
     reference: "https://modelnet.cs.princeton.edu/"
+# ETH (Pomerleau et al. 2012; the PerfectMatch generalization benchmark's four scenes): a test set only. The supplement
+# lists it among the pairwise test sets ("Summary of the testing datasets used for pairwise registration evaluation":
+# Switzerland; park, Hokuyo, 713 pairs, scale 100 m, success TE < 2 m and RE < 5 deg, train.protocols) and curates no
+# ETH training data, so no row of its training table applies. This row curates the benchmark's pairs: two single
+# scans (n_max 2) with the paper's outdoor LiDAR scan parameters (KITTI's row; d_max 100 m is also the test table's
+# scale), every scan a keyframe. Its four scenes are validation (benchmark_test_scenes.yaml), so `rap-eval
+# --protocol paper` scores them by ETH's criterion (the manifest's dataset column is "eth").
+eth:
+  scenario: "Switzerland; park"
+  sensor: Hokuyo
+  validation: [gazebo_summer, gazebo_winter, wood_autumn, wood_summer]
+  keyframes: {min_distance: 0.0, min_rotation_deg: 0.0}
+  scan:   {n_max: 2,  f_max: 1,   d_max: 100.0, eps_overlap: 0.01,  alpha_s: 0.2,  v_d: 0.25}
+  recording:
+    distributed_as: "the ASL laser registration datasets: per scene, tilting-Hokuyo scans with ground-truth poses; PerfectMatch's evaluation archive (ETH.rar, 3DSmoothNet's README) holds the four test scenes"
+    # Not checked here (no ETH data in this environment). For pairs given as a 3DMatch-style gt.log beside the scans,
+    # name the scans cloud_bin_N.ply in one folder per scene (gazebo_summer, ...) and curate them with
+    # `--source fragments --root ETH` (curate.sources.fragments resolves the gt.log pairs to one pose per scan);
+    # scans with one pose each go through `--source folder` with a 4x4 or KITTI poses file.
+    poses_file: "ground-truth pose per scan (the ASL datasets), or gt.log pairs (the benchmark archive)"
+    reference: "https://projects.asl.ethz.ch/datasets/doku.php?id=laserregistration:laserregistration"
 # The embedded synthetic recording (`curate synth`): KITTI's parameters, with per-point time.
 synthetic:
   scenario: "Procedural outdoor scene"

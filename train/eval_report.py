@@ -28,7 +28,8 @@ def summarize(result: MethodResult) -> dict:
         mine = [s for s in scores if s.benchmark == criterion.benchmark]
         if mine:
             pairwise[criterion.benchmark] = {"success": float(np.mean([s.pairwise_success for s in mine])),
-                                             "samples": len(mine), "criterion": criterion.describe()}
+                                             "samples": len(mine), "paper_pairs": criterion.paper_pairs,
+                                             "criterion": criterion.describe()}
     multiview, sparse = {}, {}
     for dataset in sorted({s.dataset for s in scores}):
         mine = [s for s in scores if s.dataset == dataset]
@@ -65,7 +66,8 @@ def markdown(summaries: Sequence[dict]) -> str:
             lines.append(f"| {s['method']} | " + " | ".join(cells) + f" | {_percent(s['pairwise_average'])} |")
         counts = [str(next((s["pairwise"][b]["samples"] for s in summaries if b in s["pairwise"]), 0))
                   for b in benchmarks]
-        lines += [f"| pairs | " + " | ".join(counts) + " | |", ""]
+        paper = [str(next(c.paper_pairs for c in PAIRWISE_CRITERIA if c.benchmark == b)) for b in benchmarks]
+        lines += [f"| pairs | " + " | ".join(counts) + " | |", "| paper's pairs | " + " | ".join(paper) + " | |", ""]
     lines += ["Multi-view registration success (%), 15 deg / 2.5 % of the registered cloud's longest axis", "",
               "| Method | Dataset | Edge | Graph | Samples | Edges |", "|---|---|---|---|---|---|"]
     for s in summaries:

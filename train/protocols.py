@@ -64,6 +64,7 @@ class PairwiseCriterion:
     max_re_deg: float | None = None
     max_rmse: float | None = None
     overlap: tuple[float, float] = (0.0, 1.0)  # [low, high) of the pair's overlap; high 1.0 includes 1.0
+    paper_pairs: int | None = None  # the supplement's "# Samples" of the benchmark's test set
 
     def __post_init__(self):
         if self.measure == "pose" and (self.max_te is None or self.max_re_deg is None or self.max_rmse is not None):
@@ -89,14 +90,15 @@ class PairwiseCriterion:
         return f"TE < {self.max_te:g} m, RE < {self.max_re_deg:g} deg"
 
 
-# The paper's table, in its column order. `datasets` are curate's dataset names (manifests/datasets.yaml).
+# The supplement's table, in its row order (the main text's column order). `datasets` are curate's
+# dataset presets (manifests/datasets.yaml), the manifest's `dataset` column.
 PAIRWISE_CRITERIA: tuple[PairwiseCriterion, ...] = (
-    PairwiseCriterion("ModelNet", ("modelnet40", "modelnet"), "pose", max_te=0.1, max_re_deg=5.0),
-    PairwiseCriterion("3DMatch", ("3dmatch",), "rmse", max_rmse=0.2, overlap=(0.3, 1.0)),
-    PairwiseCriterion("3DLoMatch", ("3dmatch",), "rmse", max_rmse=0.2, overlap=(0.1, 0.3)),
-    PairwiseCriterion("NSS", ("nss",), "pose", max_te=0.2, max_re_deg=10.0),
-    PairwiseCriterion("ETH", ("eth",), "pose", max_te=2.0, max_re_deg=5.0),
-    PairwiseCriterion("KITTI", ("kitti",), "pose", max_te=2.0, max_re_deg=5.0),
+    PairwiseCriterion("ModelNet", ("modelnet40",), "pose", max_te=0.1, max_re_deg=5.0, paper_pairs=1266),
+    PairwiseCriterion("3DMatch", ("3dmatch",), "rmse", max_rmse=0.2, overlap=(0.3, 1.0), paper_pairs=1623),
+    PairwiseCriterion("3DLoMatch", ("3dmatch",), "rmse", max_rmse=0.2, overlap=(0.1, 0.3), paper_pairs=1781),
+    PairwiseCriterion("NSS", ("nss",), "pose", max_te=0.2, max_re_deg=10.0, paper_pairs=1125),
+    PairwiseCriterion("ETH", ("eth",), "pose", max_te=2.0, max_re_deg=5.0, paper_pairs=713),
+    PairwiseCriterion("KITTI", ("kitti",), "pose", max_te=2.0, max_re_deg=5.0, paper_pairs=555),
 )
 BENCHMARKS: dict[str, PairwiseCriterion] = {c.benchmark.lower(): c for c in PAIRWISE_CRITERIA}
 

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from curate.archive import Sample
+from curate.config import build_config, load_presets
+from curate.pipeline import split_of
 from rap_model.geometry import make_transform
 from rap_model import __version__
 from train.baselines import FpfhRansacConfig
@@ -176,10 +178,25 @@ def test_criterion_lookup_and_assignment():
 
 
 def test_criteria_table_is_the_papers():
-    table = {c.benchmark: (c.measure, c.max_te, c.max_re_deg, c.max_rmse) for c in PAIRWISE_CRITERIA}
-    assert table == {"ModelNet": ("pose", 0.1, 5.0, None), "3DMatch": ("rmse", None, None, 0.2),
-                     "3DLoMatch": ("rmse", None, None, 0.2), "NSS": ("pose", 0.2, 10.0, None),
-                     "ETH": ("pose", 2.0, 5.0, None), "KITTI": ("pose", 2.0, 5.0, None)}
+    # The supplement's "Summary of the testing datasets used for pairwise registration evaluation", row by row.
+    table = {c.benchmark: (c.measure, c.max_te, c.max_re_deg, c.max_rmse, c.paper_pairs) for c in PAIRWISE_CRITERIA}
+    assert table == {"ModelNet": ("pose", 0.1, 5.0, None, 1266), "3DMatch": ("rmse", None, None, 0.2, 1623),
+                     "3DLoMatch": ("rmse", None, None, 0.2, 1781), "NSS": ("pose", 0.2, 10.0, None, 1125),
+                     "ETH": ("pose", 2.0, 5.0, None, 713), "KITTI": ("pose", 2.0, 5.0, None, 555)}
+    assert list(table) == ["ModelNet", "3DMatch", "3DLoMatch", "NSS", "ETH", "KITTI"]
+
+
+def test_every_benchmark_scores_curated_presets_and_eth_is_one():
+    presets = load_presets()
+    for criterion in PAIRWISE_CRITERIA:
+        assert all(dataset in presets for dataset in criterion.datasets), criterion
+    # ETH's benchmark pairs, curated with the eth preset, are held out and scored by ETH's criterion.
+    config = build_config("eth", "scan")
+    assert config.search.n_max == 2 and config.dataset == "eth"
+    for scene in ("gazebo_summer", "gazebo_winter", "wood_autumn", "wood_summer"):
+        assert split_of(f"eth_{scene}_scan_000000", scene, config) == "val"
+    assert criterion_for("eth", 0.4).benchmark == "ETH"
+    assert presets["eth"]["scenario"] == "Switzerland; park" and presets["eth"]["sensor"] == "Hokuyo"
 
 
 def test_inconsistent_criteria_are_refused():
@@ -224,6 +241,7 @@ def test_summary_tables_and_report(tmp_path):
     assert list(summary["sparse_view"]) == ["synthetic"]  # two-view samples are not sparse-view ones
     text = markdown([summary])
     assert "| Method | KITTI | Avg. |" in text and "| m | 50.00 | 50.00 |" in text and "| m | synthetic | 100.00" in text
+    assert "| pairs | 2 | |" in text and "| paper's pairs | 555 | |" in text
     config = load_eval_config(None, ["baseline.voxel_size=0.05", "protocol.correspondence_radius=0.04"])
     json_path, md_path = write_report([summary], tmp_path, config)
     record = json.loads(json_path.read_text())
