@@ -96,7 +96,8 @@ def estimate_poses(method: str, samples: Sequence[EvalSample], *, model=None, sa
                                  max_tokens=max_tokens, dist=dist, seed=seed)
         missing = [samples[i].sample.key for i in range(len(samples)) if i not in found]
         if missing:
-            raise TrainDataError(f"rap-eval: samples not registered (unreadable): {', '.join(missing[:3])}")
+            raise TrainDataError(f"rap-eval: samples not registered (degenerate, see the warnings above): "
+                                 f"{', '.join(missing[:3])}")
         poses = [found[i] for i in range(len(samples))]
     elif method == "fpfh-ransac":
         poses = [fpfh_ransac_poses(s.sample, baseline, seed=seed) for s in samples]

@@ -102,8 +102,8 @@ def validate(
     """Validation metrics (identical on every rank) of `model` on samples `ids` with token counts
     `tokens` (for packing), each opened by `open_sample(id)` on the rank that evaluates it.
 
-    Keys: loss, loss_samples, loss_tokens, bad_samples (unreadable, skipped with a warning), and with
-    sampling: edge_success, graph_success, re_mean_deg, re_median_deg, te_mean, te_median,
+    Keys: loss, loss_samples, loss_tokens, bad_samples (unreadable or degenerate, skipped with a
+    warning), and with sampling: edge_success, graph_success, re_mean_deg, re_median_deg, te_mean, te_median,
     te_norm_median, sampled, edges.
     """
     if len(ids) != len(tokens):
@@ -162,7 +162,7 @@ def register_samples(model: torch.nn.Module, open_sample: Callable[[int], Sample
 
 def _registered(model, batches: list, open_sample: Callable[[int], Sample], config: SamplerConfig,
                 canonical: CanonicalConfig, dist: Distributed, seed: int):
-    """Per registered sample: (id, sample, metric poses, 0); per batch with unreadable samples also
+    """Per registered sample: (id, sample, metric poses, 0); per batch with skipped samples also
     (None, None, None, their number). The sampling noise of batch b is stream 1 of `_batches`."""
     for batch, packed, generator, skipped in _batches(batches, open_sample, canonical, dist, seed, 1):
         if skipped:
@@ -212,25 +212,48 @@ def _pack(ids: Sequence[int], tokens: Sequence[int], max_tokens: int) -> list[li
     return batches
 
 
+def degenerate(sample: Sample) -> str | None:
+    """Why a sample that decoded cleanly cannot be registered, or None. The archive accepts these (a
+    view may be empty), but canonicalization needs keypoints in every view and an anchor view (the
+    largest) with some extent to set the scale."""
+    sizes = np.asarray(sample.view_sizes)
+    if (sizes == 0).any():
+        return f"view {int(np.argmax(sizes == 0))} has no keypoints"
+    anchor = sample.views()[int(np.argmax(sizes))].keypoints
+    if not np.ptp(anchor, axis=0).max() > 0:
+        return f"the anchor view's {len(anchor)} keypoints all coincide"
+    return None
+
+
 def _open(ids: list[int], open_sample: Callable[[int], Sample],
           canonical: CanonicalConfig) -> tuple[list[_ValSample], int]:
-    """The readable samples of a batch, canonicalized for inference, and how many were not readable."""
+    """The usable samples of a batch, canonicalized for inference, and how many were skipped: unreadable
+    (ArchiveError) or degenerate. Any other error is a bug and keeps its traceback."""
     items = []
     for sample_id in ids:
         try:
             sample = open_sample(sample_id)
-            views = sample.views()
-            items.append(_ValSample(sample_id, sample, canonicalize(
-                [v.keypoints for v in views], [v.features for v in views], sample.poses, train=False, config=canonical)))
-        except (ArchiveError, ValueError) as error:
-            print(f"rap-train: warning: validation sample {sample_id} skipped: {error}", file=sys.stderr, flush=True)
+        except ArchiveError as error:
+            _skipped(sample_id, str(error))
+            continue
+        problem = degenerate(sample)
+        if problem is not None:
+            _skipped(sample_id, f"sample {sample.key}: {problem}")
+            continue
+        views = sample.views()
+        items.append(_ValSample(sample_id, sample, canonicalize(
+            [v.keypoints for v in views], [v.features for v in views], sample.poses, train=False, config=canonical)))
     return items, len(ids) - len(items)
+
+
+def _skipped(sample_id: int, reason: str) -> None:
+    print(f"rap-train: warning: validation sample {sample_id} skipped: {reason}", file=sys.stderr, flush=True)
 
 
 def _batches(batches: list, open_sample: Callable[[int], Sample], canonical: CanonicalConfig, dist: Distributed,
              seed: int, stream: int):
     """This rank's batches: (readable samples, their packed batch on the device or None when none is
-    readable, the batch's noise generator, the number of unreadable samples)."""
+    readable, the batch's noise generator, the number of skipped samples)."""
     for b, batch_ids in _mine(batches, dist):
         batch, skipped = _open(batch_ids, open_sample, canonical)
         packed = pack_samples([item.canonical for item in batch]).to(dist.device) if batch else None
