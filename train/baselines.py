@@ -49,7 +49,8 @@ class FpfhRansacConfig:
     icp_max_iteration: int = 30  # open3d's default
 
     def __post_init__(self):
-        check(self.voxel_size is None or self.voxel_size > 0, "voxel_size", f"must be positive or null, got {self.voxel_size}")
+        check(self.voxel_size is None or self.voxel_size > 0, "voxel_size",
+              f"must be positive or null, got {self.voxel_size}")
         for key in ("voxel_factor", "normal_radius", "feature_radius", "ransac_distance", "icp_distance"):
             check(getattr(self, key) > 0, key, f"must be positive, got {getattr(self, key)}")
         for key in ("normal_max_nn", "feature_max_nn", "max_iteration", "icp_max_iteration"):

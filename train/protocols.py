@@ -165,7 +165,9 @@ def score_sample(sample: Sample, dataset: str, poses_est: np.ndarray, assign: Ma
     metrics = evaluate_multiview(keypoints, sample.poses, poses_est, overlap)
     success = ((metrics.rotation_error_deg < DEFAULT_THRESHOLDS.rotation_deg)
                & (metrics.normalized_translation_error < DEFAULT_THRESHOLDS.translation_ratio))
-    pairwise = _score_pair(sample, dataset, poses_est, overlap, metrics, assign, protocol) if sample.n_views == 2 else {}
+    pairwise = {}
+    if sample.n_views == 2:
+        pairwise = _score_pair(sample, dataset, poses_est, overlap, metrics, assign, protocol)
     return SampleScore(sample.key, dataset, sample.n_views, metrics.rotation_error_deg, metrics.translation_error,
                        metrics.normalized_translation_error, success, metrics.chamfer_distance, **pairwise)
 

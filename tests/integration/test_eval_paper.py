@@ -42,7 +42,8 @@ def test_paper_protocol_tables_for_the_model_and_the_baselines(tiny_model, curat
     assert "Multi-view registration success" in printed and "| fpfh-ransac | synthetic |" in printed
     record = json.loads((tmp_path / "a" / "eval.json").read_text())
     assert record["software_version"] == __version__
-    assert record["config"]["baseline"]["voxel_factor"] == 2.5 and record["config"]["baseline"]["max_iteration"] == 20000
+    assert record["config"]["baseline"]["voxel_factor"] == 2.5
+    assert record["config"]["baseline"]["max_iteration"] == 20000
     summaries = record["methods"]
     assert [s["method"] for s in summaries] == ["rap", "fpfh-ransac", "identity"]
     for summary in summaries:

@@ -247,7 +247,8 @@ def test_summary_tables_and_report(tmp_path):
     record = json.loads(json_path.read_text())
     assert record["methods"][0]["pairwise"]["KITTI"]["samples"] == 2
     assert record["software_version"] == __version__
-    assert record["config"]["baseline"]["voxel_size"] == 0.05 and record["config"]["protocol"]["correspondence_radius"] == 0.04
+    assert record["config"]["baseline"]["voxel_size"] == 0.05
+    assert record["config"]["protocol"]["correspondence_radius"] == 0.04
     assert record["config"]["baseline"]["max_iteration"] == FpfhRansacConfig().max_iteration
     assert md_path.read_text() == text
 
