@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.profiler import record_function
 
+from .minispinnet_folded import FoldedMiniSpinNet
 from .minispinnet_geometry import (
     ALIGNMENTS,
     AZIMUTH_BINS,
@@ -38,6 +39,12 @@ TRAINED_CONVENTION = "buffer"
 # descriptor, so that curation writes what the released RAP models were trained on with no download.
 PACKAGED = "packaged"
 PACKAGED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "minispinnet_3dmatch.safetensors"
+
+
+def default_chunk_size(device: torch.device, threads: int) -> int:
+    """Keypoints per batch when none is given. CPU: MEASURED_CPU_CHUNK; CUDA: large batches keep the device
+    busy (0.5 GB of activations per ~1,000 patches)."""
+    return 1024 if device.type == "cuda" else 64
 
 
 def _circular_azimuth_pad(x: torch.Tensor) -> torch.Tensor:
@@ -220,7 +227,7 @@ class MiniSpinNetDescriptor:
             raise ValueError(f"MiniSpinNet chunk_size must be >= 1, got {chunk_size}")
         self.align = align
         self.chunk_size = None if chunk_size is None else int(chunk_size)
-        self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.device = _resolve_device(device)
         self.init_seed = int(init_seed)
 
         self.packaged = False
@@ -237,6 +244,7 @@ class MiniSpinNetDescriptor:
             state, self.weights_sha256 = load_minispinnet_weights(weights)
             _load_strict(net, state, weights)
         self.net = net.to(self.device).eval()
+        self.forward = FoldedMiniSpinNet(self.net)
         self.voxelizer = SphericalVoxelizer(self.device)
 
     def identity(self) -> dict:
@@ -271,20 +279,35 @@ class MiniSpinNetDescriptor:
             query = FirstKBallQuery(shuffled, workers=torch.get_num_threads())
         cloud = torch.from_numpy(shuffled).to(self.device)
         centres = torch.from_numpy(keypoints).to(self.device)
-        out = []
-        chunk = self.chunk_size or (64 if torch.get_num_threads() == 1 else 256)
+        k = neighbours_per_patch(self.convention)
+        chunk = self.chunk_size or default_chunk_size(self.device, torch.get_num_threads())
+        # Descriptors stay on the device until the end: one transfer (and on CUDA one wait) per view.
+        out = torch.empty((len(keypoints), self.dim), dtype=torch.float32, device=self.device)
         with torch.inference_mode(), _ieee_fp32(self.device):
             for lo in range(0, len(keypoints), chunk):
                 hi = lo + chunk
                 with record_function("minispinnet.ball_query"):
-                    neighbours = query(keypoints[lo:hi], radius, neighbours_per_patch(self.convention))
+                    neighbours = query(keypoints[lo:hi], radius, k)
                 with record_function("minispinnet.patches"):
                     idx = torch.from_numpy(neighbours).to(self.device)
                     patches = normalise_patches(assemble_patches(cloud, centres[lo:hi], idx, self.convention), radius, self.align)
                 with record_function("minispinnet.voxelize"):
                     samples = self.voxelizer(patches, (idx >= 0).sum(dim=1))
-                out.append(self.net(samples).cpu())
-        return torch.cat(out).numpy().astype(np.float32, copy=False)
+                out[lo:hi] = self.forward(samples)
+        return out.cpu().numpy()
+
+def _resolve_device(device: str | torch.device | None) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown MiniSpinNet device {device!r}; expected e.g. 'cpu', 'cuda' or 'cuda:1'") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"MiniSpinNet device {device!r}: CUDA is not available to this torch ({torch.__version__})")
+    if resolved.type not in ("cpu", "cuda"):
+        raise ValueError(f"MiniSpinNet device {device!r}: only cpu and cuda are supported")
+    return resolved
 
 
 def _as_cloud(array: np.ndarray, what: str) -> np.ndarray:
