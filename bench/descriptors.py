@@ -4,13 +4,18 @@
     python bench/descriptors.py --threads 1      # single-threaded torch
     python bench/descriptors.py --keypoints 500 --repeats 1
     python bench/descriptors.py --fpfh-baseline /work/main   # FPFH of another source tree, same run
-    python bench/descriptors.py --chunk-sizes 32 64 128 256  # MiniSpinNet keypoints per batch
+    python bench/descriptors.py --chunk-sizes 16 32 64 128 --thread-counts 1 2  # MiniSpinNet batch x threads
+    python bench/descriptors.py --code /work/main --threads 1 --rounds 4  # MiniSpinNet of another tree, same run
 
 The scan (KITTI 00 frame 0, ~124k points) is downsampled as curation does (voxel v_d = 0.25 m,
 statistical outlier removal) and described at --keypoints farthest-point keypoints on a patch
 radius of 20 v_d. Each configuration runs in a fresh subprocess, so its peak RSS is its own; the
 time is the best of --repeats runs after one warm-up. A profiled run of MiniSpinNet on CPU then
-splits its time into its stages (record_function labels inside the descriptor).
+splits its time into its stages (record_function labels inside the descriptor). With CUDA present,
+MiniSpinNet on CUDA is a row of the table and --device cuda sweeps its batch sizes.
+
+On a shared machine wall-clock rates move with the other jobs' load; comparisons therefore alternate
+the configurations in rounds and also report descriptors per CPU-second (process CPU time, all threads).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ sys.path.insert(0, os.environ.get("RAP_BENCH_CODE", str(REPO)))
 from rap_model.features import KeypointConfig, build_descriptor  # noqa: E402
 from rap_model.features.keypoints import farthest_point_sampling, remove_outliers, voxel_downsample  # noqa: E402
 
-TARGET_RATE, TARGET_PEAK_MB = 300, 2048  # MiniSpinNet on CPU, from the issue
+TARGET_RATE, TARGET_PEAK_MB = 600, 2048  # MiniSpinNet on CPU, 2 cores (issue 14; peak RSS from issue 11)
 
 STAGES = (
     "minispinnet.ball_query",
@@ -143,6 +148,50 @@ def run_worker(argv: list[str], code: Path | None = None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def rates(r: dict) -> tuple[float, float]:
+    """(descriptors per wall second, per CPU second) of a worker's result."""
+    return r["keypoints"] / r["seconds"], r["keypoints"] / r["cpu_seconds"]
+
+
+def sweep(args) -> None:
+    """MiniSpinNet at each (threads, chunk size), in rounds; the median over rounds of each."""
+    threads = args.thread_counts or [args.threads]
+    print(f"MiniSpinNet {args.device}, {args.keypoints} keypoints, best of {args.repeats}, {args.rounds} rounds")
+    seen: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    for _ in range(args.rounds):
+        for t in threads:
+            for chunk in args.chunk_sizes:
+                r = run_worker(["--keypoints", str(args.keypoints), "--repeats", str(args.repeats), "--threads", str(t),
+                                "--device", args.device, "--chunk-size", str(chunk)])
+                seen.setdefault((t, chunk), []).append(rates(r))
+                print(f"  threads {t}, chunk {chunk:>4}: {rates(r)[0]:.0f} desc/s, {rates(r)[1]:.0f} desc per CPU-s")
+    print("median over rounds:")
+    for (t, chunk), values in seen.items():
+        wall, cpu = np.median(np.array(values), axis=0)
+        print(f"  threads {t}, chunk {chunk:>4}: {wall:.0f} desc/s, {cpu:.0f} desc per CPU-s")
+
+
+def compare_trees(args, common: list[str]) -> None:
+    """This tree's MiniSpinNet against --code's, alternated in rounds (each tree at its own default chunk
+    size unless --chunk-size is given)."""
+    argv = common + ["--descriptor", "minispinnet", "--device", args.device]
+    if args.chunk_size is not None:
+        argv += ["--chunk-size", str(args.chunk_size)]
+    print(f"MiniSpinNet {args.device}, {args.threads} threads, {args.keypoints} keypoints, best of {args.repeats}: "
+          f"this tree against {args.code}, {args.rounds} rounds")
+    wall_ratios, cpu_ratios = [], []
+    for _ in range(args.rounds):
+        base = run_worker(argv, code=args.code)
+        ours = run_worker(argv)
+        (ow, oc), (bw, bc) = rates(ours), rates(base)
+        wall_ratios.append(ow / bw)
+        cpu_ratios.append(oc / bc)
+        print(f"  this tree {ow:.0f} desc/s ({oc:.0f} per CPU-s), baseline {bw:.0f} desc/s ({bc:.0f} per CPU-s): "
+              f"{ow / bw:.2f}x wall, {oc / bc:.2f}x CPU")
+    print(f"median: {np.median(wall_ratios):.2f}x desc/s, {np.median(cpu_ratios):.2f}x desc per CPU-s "
+          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--keypoints", type=int, default=2000)
@@ -150,13 +199,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--descriptor", default="minispinnet", help=argparse.SUPPRESS)
-    parser.add_argument("--device", default="cpu", help=argparse.SUPPRESS)
+    parser.add_argument("--device", default="cpu", help="MiniSpinNet's device in --chunk-sizes and --code runs")
     parser.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--chunk-size", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--chunk-size", type=int, default=None, help="MiniSpinNet keypoints per batch (default: its own)")
     parser.add_argument("--fpfh-baseline", type=Path, default=None,
                         help="another source tree: its FPFH measured in the same run, as a ratio")
     parser.add_argument("--chunk-sizes", type=int, nargs="+", default=None,
                         help="MiniSpinNet keypoints per batch to compare (desc/s and desc per CPU-s)")
+    parser.add_argument("--thread-counts", type=int, nargs="+", default=None,
+                        help="with --chunk-sizes: torch thread counts to compare (default: --threads)")
+    parser.add_argument("--code", type=Path, default=None,
+                        help="another source tree (e.g. /work/main): its MiniSpinNet against this tree's, alternated")
+    parser.add_argument("--rounds", type=int, default=3, help="alternations of --chunk-sizes and --code runs")
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(args)))
@@ -173,13 +227,11 @@ def main() -> None:
                   f"{base['keypoints'] / base['seconds']:.0f} desc/s ({base['keypoints'] / base['cpu_seconds']:.0f} "
                   f"per CPU-s): {base['seconds'] / ours['seconds']:.2f}x")
         return
+    if args.code is not None:
+        compare_trees(args, common)
+        return
     if args.chunk_sizes:
-        print(f"MiniSpinNet CPU, {args.threads} threads, {args.keypoints} keypoints, best of {args.repeats}")
-        for _ in range(2):
-            for chunk in args.chunk_sizes:
-                r = run_worker(common + ["--descriptor", "minispinnet", "--chunk-size", str(chunk)])
-                print(f"  chunk {chunk:>4}: {r['keypoints'] / r['seconds']:.0f} desc/s, "
-                      f"{r['keypoints'] / r['cpu_seconds']:.0f} desc per CPU-s")
+        sweep(args)
         return
 
     import torch

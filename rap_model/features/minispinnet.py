@@ -42,8 +42,15 @@ PACKAGED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "minispinnet_3d
 
 
 def default_chunk_size(device: torch.device, threads: int) -> int:
-    """Keypoints per batch when none is given. CPU: MEASURED_CPU_CHUNK; CUDA: large batches keep the device
-    busy (0.5 GB of activations per ~1,000 patches)."""
+    """Keypoints per batch when none is given.
+
+    CPU: 64 at any thread count. Measured on the 2-core development machine (shared, so as medians of
+    alternated rounds; `python bench/descriptors.py --chunk-sizes 16 32 64 128 --thread-counts 1 --rounds 3`):
+    64 best on one thread (median 398 desc/s against 318-326 with 16-32 and 274 with 128 at load ~11; 256
+    was slower still, its activations of ~20 MB per layer leave the core's cache); with two threads each
+    gets half a batch (two threads could not be measured there: other jobs' load made them 5-10x slower). CUDA: 1024, large enough to keep the device
+    busy between the CPU's ball queries (about 0.5 GB of activations).
+    """
     return 1024 if device.type == "cuda" else 64
 
 
@@ -200,9 +207,7 @@ class MiniSpinNetDescriptor:
     device: torch device; None = CUDA when available, else CPU.
     chunk_size: keypoints per batch; bounds memory. The patches do not depend on it (one shuffle
         per view); only the convolution kernels, chosen per batch size, round differently (< 1e-6).
-        None: chosen per call by torch's thread count, as measured on the 2-core development machine
-        (`python bench/descriptors.py --chunk-sizes 32 64 128 256 --threads 1`): 64 on one thread
-        (curation's workers; 455-464 desc/s against 365-409 with 256), 256 on more.
+        None: `default_chunk_size` of the device (measured there).
     align: "z" (cylinder axis = the view's z axis) or "pca" (smallest principal axis of the patch,
         facing the sensor at the view's origin).
     """

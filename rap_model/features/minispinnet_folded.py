@@ -7,10 +7,14 @@
 - The activations are channels-last (NHWC), the layout oneDNN's CPU convolutions (and cuDNN's) run
   fastest on this 7 x 20 cylinder; the attention pool's 1x1 convolutions are then plain matrix products.
 
-Measured with `python bench/descriptors.py --network` on the 2-core development machine: the cylinder
-convolutions 1.4-2x faster than the module's NCHW form at 32-128 patches per batch. The results differ
-from the module's only by float rounding (the folding reorders a few products; < 1e-5 on unit-norm
-descriptors, tested in tests/unit/test_minispinnet_folded.py).
+Measured on the 2-core development machine (AMD EPYC with AVX-512, one thread, CPU time of the
+cylinder convolutions alone): 1.1-1.45x the module's NCHW form at 16-128 patches per batch, about
+185 GFLOP/s (0.12 GFLOP per patch); whole descriptors 1.15x (`python bench/descriptors.py --code OLD_TREE`).
+Not used, as measured: im2col + one matrix product per layer (3-6x slower), torch's non-oneDNN
+convolution (1.6-2.4x slower), and `torch.compile` of this module (inductor, 5 % faster after 79 s of
+compilation per process: it pays only after about a million descriptors). The results differ from the
+module's by float rounding only (the folding reorders a few products; < 1e-5 on unit-norm descriptors,
+tests/unit/test_minispinnet_folded.py).
 """
 
 from __future__ import annotations
