@@ -44,14 +44,18 @@ PACKAGED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "minispinnet_3d
 def default_chunk_size(device: torch.device, threads: int) -> int:
     """Keypoints per batch when none is given.
 
-    CPU: 64 at any thread count. Measured on the 2-core development machine (shared, so as medians of
-    alternated rounds; `python bench/descriptors.py --chunk-sizes 16 32 64 128 --thread-counts 1 --rounds 3`):
-    64 best on one thread (median 398 desc/s against 318-326 with 16-32 and 274 with 128 at load ~11; 256
-    was slower still, its activations of ~20 MB per layer leave the core's cache); with two threads each
-    gets half a batch (two threads could not be measured there: other jobs' load made them 5-10x slower). CUDA: 1024, large enough to keep the device
-    busy between the CPU's ball queries (about 0.5 GB of activations).
+    CPU, measured on the 2-core development machine (shared, so as medians of alternated rounds):
+    - one thread (curation's workers): 64, the best (`python bench/descriptors.py --chunk-sizes 16 32 64 128
+      --thread-counts 1 --rounds 3`: median 398 desc/s against 318-326 with 16-32 and 274 with 128; 256 is
+      slower still, its activations of ~20 MB per layer leave the core's cache);
+    - more threads: 256. Two threads against the previous code (which used 256 there), `--code OLD
+      --threads 2`: 0.57x with 64, 0.97x with 256; each batch is a few parallel regions, and fewer of them
+      wait less on a thread that another job holds off the core (load 7-8 on the 2 cores then).
+    CUDA: 1024, large enough to keep the device busy between the CPU's ball queries (~0.5 GB of activations).
     """
-    return 1024 if device.type == "cuda" else 64
+    if device.type == "cuda":
+        return 1024
+    return 64 if threads == 1 else 256
 
 
 def _circular_azimuth_pad(x: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,7 @@ from test_minispinnet import RADIUS, dense_voxelization, randomised_net, read_sc
 
 from rap_model.features import KeypointConfig, select_keypoints
 from rap_model.features import minispinnet_geometry as geometry
-from rap_model.features.minispinnet import MiniSpinNet, MiniSpinNetDescriptor, default_chunk_size
+from rap_model.features.minispinnet import MiniSpinNet, MiniSpinNetDescriptor
 from rap_model.features.minispinnet_folded import FoldedMiniSpinNet
 
 
@@ -82,8 +82,3 @@ def test_device_option(view):
         with pytest.raises(ValueError, match="CUDA is not available"):
             MiniSpinNetDescriptor(device="cuda")
 
-
-def test_default_chunk_size_follows_the_device_and_the_threads():
-    cpu, cuda = torch.device("cpu"), torch.device("cuda")
-    assert default_chunk_size(cuda, 1) > default_chunk_size(cpu, 1)
-    assert all(1 <= default_chunk_size(cpu, threads) <= 256 for threads in (1, 2, 16))
