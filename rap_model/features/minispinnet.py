@@ -2,7 +2,9 @@
 
 Pure PyTorch on CPU or CUDA. The module and parameter names follow the reference, so the 58
 `Desc.*` entries of a BUFFER / BUFFER-X / RAP weights file load strictly after stripping the prefix.
-Patch geometry (ball query, alignment, spherical voxelization) lives in `minispinnet_geometry`.
+Patch geometry (ball query, alignment, spherical voxelization) lives in `minispinnet_geometry`; the
+descriptor computes with `minispinnet_folded`'s inference form of the loaded network (same function,
+BatchNorm folded, channels-last).
 """
 
 from __future__ import annotations
@@ -253,7 +255,8 @@ class MiniSpinNetDescriptor:
             state, self.weights_sha256 = load_minispinnet_weights(weights)
             _load_strict(net, state, weights)
         self.net = net.to(self.device).eval()
-        self.forward = FoldedMiniSpinNet(self.net)
+        # What compute() runs: the same function, BatchNorm folded and channels-last (a snapshot of `net`).
+        self.folded_net = FoldedMiniSpinNet(self.net)
         self.voxelizer = SphericalVoxelizer(self.device)
 
     def identity(self) -> dict:
@@ -290,7 +293,7 @@ class MiniSpinNetDescriptor:
         centres = torch.from_numpy(keypoints).to(self.device)
         k = neighbours_per_patch(self.convention)
         chunk = self.chunk_size or default_chunk_size(self.device, torch.get_num_threads())
-        # Descriptors stay on the device until the end: one transfer (and on CUDA one wait) per view.
+        # Descriptors stay on the device until the end: one device-to-host copy per view, not per batch.
         out = torch.empty((len(keypoints), self.dim), dtype=torch.float32, device=self.device)
         with torch.inference_mode(), _ieee_fp32(self.device):
             for lo in range(0, len(keypoints), chunk):
@@ -302,8 +305,9 @@ class MiniSpinNetDescriptor:
                     patches = normalise_patches(assemble_patches(cloud, centres[lo:hi], idx, self.convention), radius, self.align)
                 with record_function("minispinnet.voxelize"):
                     samples = self.voxelizer(patches, (idx >= 0).sum(dim=1))
-                out[lo:hi] = self.forward(samples)
+                out[lo:hi] = self.folded_net(samples)
         return out.cpu().numpy()
+
 
 def _resolve_device(device: str | torch.device | None) -> torch.device:
     if device is None:

@@ -73,7 +73,7 @@ def test_device_option(view):
     by_name = MiniSpinNetDescriptor(device="cpu", chunk_size=8).compute(down, keypoints[:12], RADIUS)
     by_device = MiniSpinNetDescriptor(device=torch.device("cpu"), chunk_size=8).compute(down, keypoints[:12], RADIUS)
     np.testing.assert_array_equal(by_name, by_device)
-    assert MiniSpinNetDescriptor(device="cpu").forward.point_weight.device.type == "cpu"
+    assert MiniSpinNetDescriptor(device="cpu").folded_net.point_weight.device.type == "cpu"
     with pytest.raises(ValueError, match="unknown MiniSpinNet device 'gpu0'"):
         MiniSpinNetDescriptor(device="gpu0")
     with pytest.raises(ValueError, match="only cpu and cuda"):
