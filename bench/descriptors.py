@@ -257,7 +257,8 @@ def main() -> None:
     cpu = next(r for r in results if r["descriptor"] == "minispinnet" and r["device"] == "cpu")
     cpu_rate = cpu["keypoints"] / cpu["seconds"]
     met = cpu_rate >= TARGET_RATE and cpu["peak_rss_mb"] < TARGET_PEAK_MB
-    print(f"CPU target (>= {TARGET_RATE} desc/s, peak RSS < {TARGET_PEAK_MB} MB): {'met' if met else 'NOT met'} "
+    print(f"CPU target (>= {TARGET_RATE} desc/s on 2 cores, peak RSS < {TARGET_PEAK_MB} MB; this run {args.threads} "
+          f"threads): {'met' if met else 'NOT met'} "
           f"({cpu_rate:.0f} desc/s, {cpu['peak_rss_mb']:.0f} MB; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
 
     stages = run_worker(common + ["--repeats", "1", "--profile"])["profile"]
