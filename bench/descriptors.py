@@ -128,10 +128,10 @@ def profile(desc, down, keypoints, radius) -> dict:
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
-    start = time.perf_counter()
     with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()  # inside: the profiler's own start and stop take seconds
         desc.compute(down, keypoints, radius)
-    total = time.perf_counter() - start
+        total = time.perf_counter() - start
     stages = {name: 0.0 for name in STAGES}
     for event in prof.key_averages():
         if event.key in stages:
