@@ -9,7 +9,8 @@
 
 Measured on the 2-core development machine (AMD EPYC with AVX-512, one thread, CPU time of the
 cylinder convolutions alone): 1.1-1.45x the module's NCHW form at 16-128 patches per batch, about
-185 GFLOP/s (0.12 GFLOP per patch); whole descriptors 1.15x (`python bench/descriptors.py --code OLD_TREE`).
+185 GFLOP/s (0.12 GFLOP per patch); whole descriptors 1.13-1.23x per CPU-second (medians of 4-6
+alternated rounds, `python bench/descriptors.py --code OLD_TREE --threads 1`).
 Not used, as measured: im2col + one matrix product per layer (3-6x slower), torch's non-oneDNN
 convolution (1.6-2.4x slower), and `torch.compile` of this module (inductor, 5 % faster after 79 s of
 compilation per process: it pays only after about a million descriptors). The results differ from the
@@ -102,9 +103,13 @@ class FoldedMiniSpinNet(nn.Module):
         """max over samples of ReLU(BN(conv1x1)), as (B, 48, 7, 20) channels-last, channel = shell * 16 + c.
 
         With BatchNorm folded in, the map is affine and ReLU monotone: the max of the affine values
-        followed by ReLU is the same number, on 10x fewer elements."""
-        linear = torch.addmm(self.point_bias, self.point_weight, samples.reshape(3, -1))
-        extreme = linear.view(self.point_channels, b, CELL_SAMPLES, RADIAL_BINS, _CELLS_PER_SHELL).amax(dim=2).relu_()
+        followed by ReLU is the same number, on 10x fewer elements. The max is kept running over the 10
+        sample slots, so the (16, B, 10, 420) values are never stored at once (measured 2.1x faster)."""
+        slots = samples.view(3, b, CELL_SAMPLES, -1)
+        extreme = torch.addmm(self.point_bias, self.point_weight, slots[:, :, 0].reshape(3, -1))
+        for slot in range(1, CELL_SAMPLES):
+            torch.maximum(extreme, torch.addmm(self.point_bias, self.point_weight, slots[:, :, slot].reshape(3, -1)), out=extreme)
+        extreme = extreme.view(self.point_channels, b, RADIAL_BINS, _CELLS_PER_SHELL).relu_()
         # (16, B, shell, cell) -> memory (B, cell, shell, 16) = NHWC with channel shell * 16 + c.
         nhwc = extreme.permute(1, 3, 2, 0).reshape(b, ELEVATION_BINS, AZIMUTH_BINS, RADIAL_BINS * self.point_channels)
         return nhwc.permute(0, 3, 1, 2)
