@@ -52,7 +52,9 @@ def default_chunk_size(device: torch.device, threads: int) -> int:
       slower still, its activations of ~20 MB per layer leave the core's cache);
     - more threads: 256. Two threads against the previous code (which used 256 there), `--code OLD
       --threads 2`: 0.57x with 64, 0.97x with 256; each batch is a few parallel regions, and fewer of them
-      wait less on a thread that another job holds off the core (load 7-8 on the 2 cores then).
+      wait less on a thread that another job holds off the core (load 7-8 on the 2 cores then). On that
+      shared machine two threads ran at 30-170 desc/s against 250-500 for one: use one thread per process
+      (as curation's workers do) where other jobs share the cores.
     CUDA: 1024, large enough to keep the device busy between the CPU's ball queries (~0.5 GB of activations).
     """
     if device.type == "cuda":
