@@ -180,9 +180,11 @@ def compare_trees(args, common: list[str]) -> None:
     print(f"MiniSpinNet {args.device}, {args.threads} threads, {args.keypoints} keypoints, best of {args.repeats}: "
           f"this tree against {args.code}, {args.rounds} rounds")
     wall_ratios, cpu_ratios = [], []
-    for _ in range(args.rounds):
-        base = run_worker(argv, code=args.code)
-        ours = run_worker(argv)
+    for round_ in range(args.rounds):
+        if round_ % 2:  # the order alternates too, so that neither tree always runs first
+            ours, base = run_worker(argv), run_worker(argv, code=args.code)
+        else:
+            base, ours = run_worker(argv, code=args.code), run_worker(argv)
         (ow, oc), (bw, bc) = rates(ours), rates(base)
         wall_ratios.append(ow / bw)
         cpu_ratios.append(oc / bc)
