@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_minispinnet import RADIUS, dense_voxelization, randomised_net, read_scan, reference_forward
+from minispinnet_reference import RADIUS, dense_voxelization, randomised_net, read_scan, reference_forward
 
 from rap_model.features import KeypointConfig, select_keypoints
 from rap_model.features import minispinnet_geometry as geometry
