@@ -2,7 +2,9 @@
 
 Pure PyTorch on CPU or CUDA. The module and parameter names follow the reference, so the 58
 `Desc.*` entries of a BUFFER / BUFFER-X / RAP weights file load strictly after stripping the prefix.
-Patch geometry (ball query, alignment, spherical voxelization) lives in `minispinnet_geometry`.
+Patch geometry (ball query, alignment, spherical voxelization) lives in `minispinnet_geometry`; the
+descriptor computes with `minispinnet_folded`'s inference form of the loaded network (same function,
+BatchNorm folded, channels-last).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.profiler import record_function
 
+from .minispinnet_folded import FoldedMiniSpinNet
 from .minispinnet_geometry import (
     ALIGNMENTS,
     AZIMUTH_BINS,
@@ -38,6 +41,25 @@ TRAINED_CONVENTION = "buffer"
 # descriptor, so that curation writes what the released RAP models were trained on with no download.
 PACKAGED = "packaged"
 PACKAGED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "minispinnet_3dmatch.safetensors"
+
+
+def default_chunk_size(device: torch.device, threads: int) -> int:
+    """Keypoints per batch when none is given.
+
+    CPU, measured on the 2-core development machine (shared, so as medians of alternated rounds):
+    - one thread (curation's workers): 64, the best (`python bench/descriptors.py --chunk-sizes 16 32 64 128
+      --thread-counts 1 --rounds 3`: median 398 desc/s against 318-326 with 16-32 and 274 with 128; 256 is
+      slower still, its activations of ~20 MB per layer leave the core's cache);
+    - more threads: 256. Two threads against the previous code (which used 256 there), `--code OLD
+      --threads 2`: 0.57x with 64, 0.97x with 256; each batch is a few parallel regions, and fewer of them
+      wait less on a thread that another job holds off the core (load 7-8 on the 2 cores then). On that
+      shared machine two threads ran at 30-170 desc/s against 250-500 for one: use one thread per process
+      (as curation's workers do) where other jobs share the cores.
+    CUDA: 1024, large enough to keep the device busy between the CPU's ball queries (~0.5 GB of activations).
+    """
+    if device.type == "cuda":
+        return 1024
+    return 64 if threads == 1 else 256
 
 
 def _circular_azimuth_pad(x: torch.Tensor) -> torch.Tensor:
@@ -193,9 +215,7 @@ class MiniSpinNetDescriptor:
     device: torch device; None = CUDA when available, else CPU.
     chunk_size: keypoints per batch; bounds memory. The patches do not depend on it (one shuffle
         per view); only the convolution kernels, chosen per batch size, round differently (< 1e-6).
-        None: chosen per call by torch's thread count, as measured on the 2-core development machine
-        (`python bench/descriptors.py --chunk-sizes 32 64 128 256 --threads 1`): 64 on one thread
-        (curation's workers; 455-464 desc/s against 365-409 with 256), 256 on more.
+        None: `default_chunk_size` of the device (measured there).
     align: "z" (cylinder axis = the view's z axis) or "pca" (smallest principal axis of the patch,
         facing the sensor at the view's origin).
     """
@@ -220,7 +240,7 @@ class MiniSpinNetDescriptor:
             raise ValueError(f"MiniSpinNet chunk_size must be >= 1, got {chunk_size}")
         self.align = align
         self.chunk_size = None if chunk_size is None else int(chunk_size)
-        self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.device = _resolve_device(device)
         self.init_seed = int(init_seed)
 
         self.packaged = False
@@ -237,6 +257,8 @@ class MiniSpinNetDescriptor:
             state, self.weights_sha256 = load_minispinnet_weights(weights)
             _load_strict(net, state, weights)
         self.net = net.to(self.device).eval()
+        # What compute() runs: the same function, BatchNorm folded and channels-last (a snapshot of `net`).
+        self.folded_net = FoldedMiniSpinNet(self.net)
         self.voxelizer = SphericalVoxelizer(self.device)
 
     def identity(self) -> dict:
@@ -271,20 +293,36 @@ class MiniSpinNetDescriptor:
             query = FirstKBallQuery(shuffled, workers=torch.get_num_threads())
         cloud = torch.from_numpy(shuffled).to(self.device)
         centres = torch.from_numpy(keypoints).to(self.device)
-        out = []
-        chunk = self.chunk_size or (64 if torch.get_num_threads() == 1 else 256)
+        k = neighbours_per_patch(self.convention)
+        chunk = self.chunk_size or default_chunk_size(self.device, torch.get_num_threads())
+        # Descriptors stay on the device until the end: one device-to-host copy per view, not per batch.
+        out = torch.empty((len(keypoints), self.dim), dtype=torch.float32, device=self.device)
         with torch.inference_mode(), _ieee_fp32(self.device):
             for lo in range(0, len(keypoints), chunk):
                 hi = lo + chunk
                 with record_function("minispinnet.ball_query"):
-                    neighbours = query(keypoints[lo:hi], radius, neighbours_per_patch(self.convention))
+                    neighbours = query(keypoints[lo:hi], radius, k)
                 with record_function("minispinnet.patches"):
                     idx = torch.from_numpy(neighbours).to(self.device)
                     patches = normalise_patches(assemble_patches(cloud, centres[lo:hi], idx, self.convention), radius, self.align)
                 with record_function("minispinnet.voxelize"):
                     samples = self.voxelizer(patches, (idx >= 0).sum(dim=1))
-                out.append(self.net(samples).cpu())
-        return torch.cat(out).numpy().astype(np.float32, copy=False)
+                out[lo:hi] = self.folded_net(samples)
+        return out.cpu().numpy()
+
+
+def _resolve_device(device: str | torch.device | None) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown MiniSpinNet device {device!r}; expected e.g. 'cpu', 'cuda' or 'cuda:1'") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"MiniSpinNet device {device!r}: CUDA is not available to this torch ({torch.__version__})")
+    if resolved.type not in ("cpu", "cuda"):
+        raise ValueError(f"MiniSpinNet device {device!r}: only cpu and cuda are supported")
+    return resolved
 
 
 def _as_cloud(array: np.ndarray, what: str) -> np.ndarray:
