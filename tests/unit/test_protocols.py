@@ -257,3 +257,12 @@ def test_ecdf():
     values, fraction = ecdf(np.array([3.0, 1.0, 2.0, 2.0]))
     np.testing.assert_array_equal(values, [1.0, 2.0, 2.0, 3.0])
     np.testing.assert_array_equal(fraction, [0.25, 0.5, 0.75, 1.0])
+
+
+def test_a_pair_without_curated_overlap_is_scored_on_its_one_edge():
+    """A ModelNet pair may have zero voxel IoU (its preset allows it): rap-eval scores it, not crashes."""
+    sample = make_sample(overlap=0.0)
+    exact = score_sample(sample, "modelnet40", sample.poses)
+    assert exact.re_deg.shape == (1,) and exact.benchmark == "ModelNet" and exact.pairwise_success is True
+    turned = score_sample(sample, "modelnet40", perturbed(sample, 1, degrees=10.0))
+    assert turned.re_deg[0] == pytest.approx(10.0, abs=1e-6) and turned.pairwise_success is False
