@@ -28,10 +28,11 @@ from .stages.features import describe_view
 from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
 from .stages.overlap import overlap_subsample, voxel_keys
 from .stages.view_cache import ViewCache, view_address
-from .stages.views import accumulate_view
+from .stages.view_blocks import ViewBlocks
 from .timing import StageTimer
 
 _OPEN: dict = {}  # this process's opened source: {"spec": SourceSpec, "source": FrameSource}
+_BLOCKS: dict = {}  # this process's submap blocks (stages.view_blocks) of one store: {"at": (dir, v_d), "blocks": ...}
 
 
 def init_worker(threads: int) -> None:
@@ -200,10 +201,8 @@ def _submap_view(task: SampleTask, store: KeyframeStore, frames: list, timer: St
         cached = None if cache is None else cache.get(address)
         if cached is not None and not config.output.store_dense:
             return None, cached.keypoints, cached.features, store.frame(frames[len(frames) // 2]).pose
-        records = [store.frame(f) for f in frames]
-        view_points = accumulate_view([r.points for r in records], [r.pose for r in records],
-                                      len(frames) // 2, config.features.voxel_size)
-        pose = records[len(frames) // 2].pose
+        pose = store.frame(frames[len(frames) // 2]).pose
+        view_points = _view_blocks(store, config.features.voxel_size).view(frames, pose)
     if cached is not None:
         return view_points, cached.keypoints, cached.features, pose
     with timer("descriptors"):
@@ -213,3 +212,18 @@ def _submap_view(task: SampleTask, store: KeyframeStore, frames: list, timer: St
         with timer("views"):
             cache.put(address, ScanFeatures(view.keypoints, view.features))
     return view_points, view.keypoints, view.features, pose
+
+
+def _view_blocks(store: KeyframeStore, voxel_size: float) -> ViewBlocks:
+    """This process's ViewBlocks of the store (those of an earlier store are dropped). Nothing writes to
+    the store while samples are built, so a store written since (a new run into the same folder) has
+    another inode or mtime."""
+    info = store.directory.stat()
+    at = (str(store.directory), info.st_ino, info.st_mtime_ns, float(voxel_size))
+    if _BLOCKS.get("at") != at:
+        def keyframe(frame: int):
+            record = store.frame(frame)
+            return record.points, record.pose
+
+        _BLOCKS.update(at=at, blocks=ViewBlocks(keyframe, voxel_size))
+    return _BLOCKS["blocks"]

@@ -27,15 +27,26 @@ def voxel_keys(points: np.ndarray, voxel_size: float, pose: np.ndarray | None = 
     if pose is not None:
         pose = np.asarray(pose, dtype=np.float64)
         points = points @ pose[:3, :3].T + pose[:3, 3]
-    index = np.floor(points / voxel_size).astype(np.int64)
+    return np.unique(pack_voxel_index(np.floor(points / voxel_size).astype(np.int64), voxel_size))
+
+
+def pack_voxel_index(index: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(P,) int64 keys of (P, 3) int64 voxel indices (`voxel_size` only names the grid in the error);
+    keys sort as the indices do lexicographically."""
     if len(index) and (index.min() < -_OFFSET or index.max() >= _OFFSET):
         raise ValueError(
             f"overlap: points span voxel indices [{index.min()}, {index.max()}] at {voxel_size} m; "
             f"keys hold [{-_OFFSET}, {_OFFSET - 1}] per axis"
         )
-    index += _OFFSET
-    keys = (index[:, 0] << (2 * _BITS)) | (index[:, 1] << _BITS) | index[:, 2]
-    return np.unique(keys)
+    index = index + _OFFSET
+    return (index[:, 0] << (2 * _BITS)) | (index[:, 1] << _BITS) | index[:, 2]
+
+
+def unpack_voxel_index(keys: np.ndarray) -> np.ndarray:
+    """(P, 3) int64 voxel indices of pack_voxel_index's keys."""
+    mask = (1 << _BITS) - 1
+    keys = np.asarray(keys, dtype=np.int64)
+    return np.stack([keys >> (2 * _BITS), (keys >> _BITS) & mask, keys & mask], axis=1) - _OFFSET
 
 
 def union_keys(keys_list: Sequence[np.ndarray]) -> np.ndarray:

@@ -1,10 +1,8 @@
 import numpy as np
-import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
 from curate.stages.views import accumulate_view, reference_offset, view_centre, view_pose
-from rap_model.features.keypoints import voxel_downsample
 
 
 def pose(yaw_deg, translation):
@@ -21,19 +19,34 @@ def keyframes(n=3, seed=0):
     return points, poses
 
 
-def test_submap_equals_manual_transform_and_voxelize():
+def world_grid_reference(points, poses, reference, voxel):
+    """Centroid per occupied world-grid voxel in float64, sorted by voxel index, in the reference frame."""
+    world = np.concatenate([p.astype(np.float64) @ T[:3, :3].T + T[:3, 3] for p, T in zip(points, poses)])
+    index = np.floor(world / voxel).astype(np.int64)
+    voxels, inverse, counts = np.unique(index, axis=0, return_inverse=True, return_counts=True)
+    centroid = np.zeros((len(voxels), 3))
+    np.add.at(centroid, inverse.ravel(), world)
+    centroid /= counts[:, None]
+    T = poses[reference]
+    return (centroid - T[:3, 3]) @ T[:3, :3]
+
+
+def test_submap_is_the_world_grid_centroids_in_the_reference_frame():
     points, poses = keyframes(3)
     view = accumulate_view(points, poses, reference=1, voxel_size=0.5)
-
-    reference_inv = np.linalg.inv(poses[1])
-    manual = []
-    for p, T in zip(points, poses):
-        relative = reference_inv @ T
-        manual.append(p.astype(np.float64) @ relative[:3, :3].T + relative[:3, 3])
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(manual)))
-    expected = np.asarray(cloud.voxel_down_sample(0.5).points)
+    expected = world_grid_reference(points, poses, 1, 0.5)
     assert view.dtype == np.float32 and view.shape == expected.shape
     np.testing.assert_allclose(view, expected, atol=1e-5)
+
+
+def test_the_grid_is_anchored_in_the_world_not_at_the_cloud_bounds():
+    # open3d anchors its grid at the cloud's minimum: a far point would move every voxel border.
+    points, poses = keyframes(2)
+    moved = [np.concatenate([points[0], [[40.0, 40.0, 40.0]]]).astype(np.float32), points[1]]
+    view, with_far_point = accumulate_view(points, poses, 0, 0.5), accumulate_view(moved, poses, 0, 0.5)
+    far = np.all(np.isclose(with_far_point, [40.0, 40.0, 40.0], atol=1e-4), axis=1)
+    assert far.sum() == 1
+    np.testing.assert_array_equal(np.sort(with_far_point[~far], axis=0), np.sort(view, axis=0))
 
 
 def test_view_is_in_the_reference_sensor_frame():
@@ -47,9 +60,11 @@ def test_view_is_in_the_reference_sensor_frame():
     np.testing.assert_allclose(np.sort(world_again, axis=0), np.sort(world, axis=0), atol=1e-4)
 
 
-def test_scan_view_is_the_voxelized_keyframe():
-    points, poses = keyframes(1)
-    np.testing.assert_array_equal(accumulate_view(points, poses, 0, 0.5), voxel_downsample(points[0], 0.5))
+def test_the_order_of_the_keyframes_does_not_change_a_bit():
+    points, poses = keyframes(4)
+    order = [2, 0, 3, 1]
+    shuffled = accumulate_view([points[i] for i in order], [poses[i] for i in order], order.index(1), 0.5)
+    np.testing.assert_array_equal(shuffled, accumulate_view(points, poses, 1, 0.5))
 
 
 def test_reference_is_the_middle_keyframe_and_pose_and_centre():
