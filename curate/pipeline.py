@@ -48,9 +48,9 @@ from .sources import PrepareContext, SourceSpec, source_type
 from .stages.features import descriptor_for, descriptor_id, descriptor_identity
 from .stages.keyframe_store import KeyframeStore
 from .stages.keyframes import select_keyframes
-from .stages.interval_keys import IntervalKeys
 from .stages.view_cache import ViewCache
-from .stages.search import SampleSpec, SearchResult, ViewGeometry, search_samples
+from .stages.search import SearchResult
+from .stages.sequence_search import result_state, saved_result, search_store
 from .tasks import KeyframeTask, SampleTask, build_sample, prepare_keyframe
 from .stats import SequenceStats, add_seconds, report_stats
 from .timing import StageTimer
@@ -320,39 +320,11 @@ class CurationPipeline:
         """Algorithm 2; its result is kept so that a resumed run does not search again."""
         config = self.configs[kind]
         prefix = shard_prefix(spec.dataset, spec.sequence, kind)
-        indices, store = keyframes.indices, keyframes.store
-        saved = self.out.read_state(prefix, "search")
-        if saved is not None and saved["keyframes"] == indices.tolist():
-            return SearchResult(
-                samples=[SampleSpec([tuple(i) for i in s["intervals"]], np.array(s["overlap"]), s["attempts"])
-                         for s in saved["samples"]],
-                attempts=saved["attempts"], rejections=saved["rejections"], targets=saved["targets"],
-            )
-
-        # Per keyframe once: its centre and point count; a view's keys come from IntervalKeys, so that
-        # a proposal's cost does not grow with the keyframes of its views.
-        parts = [store.overlap_keys(int(f)) for f in indices]
-        centres = np.stack([p[1] for p in parts]) if parts else np.zeros((0, 3))
-        counts = np.array([p[2] for p in parts], np.float64)
-        interval_keys = IntervalKeys(len(indices), lambda position: store.overlap_keys(int(indices[position]))[0])
-
-        def geometry(start: int, length: int) -> ViewGeometry:
-            weights = counts[start:start + length]
-            centre = (centres[start:start + length] * weights[:, None]).sum(0) / weights.sum()
-            return ViewGeometry(interval_keys.union(start, length), centre)
-
-        positions = poses[indices][:, :3, 3] if len(indices) else np.zeros((0, 3))
-        result = search_samples(len(indices), geometry, config.search,
-                                rng(config.seed, spec.dataset, spec.sequence, KINDS.index(kind)),
-                                keyframe_positions=positions, proposal=config.search.proposal)
-        self.out.write_state(prefix, "search", {
-            "keyframes": indices.tolist(),
-            "targets": result.targets,
-            "attempts": result.attempts,
-            "rejections": dict(result.rejections),
-            "samples": [{"intervals": [list(map(int, i)) for i in s.intervals], "overlap": np.asarray(s.overlap).tolist(),
-                         "attempts": s.attempts} for s in result.samples],
-        })
+        result = saved_result(self.out.read_state(prefix, "search"), keyframes.indices)
+        if result is None:
+            result = search_store(keyframes.indices, keyframes.store, poses, config.search,
+                                  rng(config.seed, spec.dataset, spec.sequence, KINDS.index(kind)))
+            self.out.write_state(prefix, "search", result_state(keyframes.indices, result))
         return result
 
     # -- the whole folder --------------------------------------------------------------------------

@@ -66,10 +66,14 @@ def search_samples(
     keyframe_positions: np.ndarray | None = None,
     target: int | None = None,
     proposal: str = "local",
+    centre: Callable[[int, int], np.ndarray] | None = None,
 ) -> SearchResult:
     """Algorithm 2 over M = n_keyframes keyframes.
 
     geometry(start, length): the view of keyframes [start, start + length) (cached by the caller).
+    centre(start, length): the same view's centre alone, where the caller has it cheaper than its keys;
+    then an attempt that fails a centre distance never asks for any of its views' keys, and its cost does
+    not depend on F.
     keyframe_positions: (M, 3) world positions of the keyframes' sensors, needed by "local".
     target: samples to aim for; default target_count(M, cfg).
     N is drawn from U{n_min, min(n_max, M // f_min)}: more views than that can never be disjoint.
@@ -108,7 +112,8 @@ def search_samples(
             for _ in range(cfg.t_max):
                 attempts += 1
                 tries += 1
-                outcome = _attempt(n_keyframes, n_views, geometry, cfg, rng, keyframe_positions, proposal, accepted)
+                outcome = _attempt(n_keyframes, n_views, geometry, centre, cfg, rng, keyframe_positions, proposal,
+                                   accepted)
                 if not isinstance(outcome, str):
                     break
                 rejections[outcome] = rejections.get(outcome, 0) + 1
@@ -152,6 +157,7 @@ def _attempt(
     n_keyframes: int,
     n_views: int | None,
     geometry: Callable[[int, int], ViewGeometry],
+    centre_of: Callable[[int, int], np.ndarray] | None,
     cfg: SearchConfig,
     rng: np.random.Generator,
     positions: np.ndarray | None,
@@ -172,17 +178,24 @@ def _attempt(
     if tuple(intervals) in accepted:
         return "duplicate"
 
-    # View by view, so that a centre too far from (or too near to) an earlier one spares the later views' geometry.
+    # View by view, so that a centre too far from (or too near to) an earlier one spares the later views'
+    # geometry (with centre_of, every view's keys).
     views: list[ViewGeometry] = []
+    centres: list[np.ndarray] = []
     for start, length in intervals:
-        view = geometry(start, length)
-        centre = np.asarray(view.centre, dtype=np.float64)
-        distances = [np.linalg.norm(centre - np.asarray(v.centre, dtype=np.float64)) for v in views]
+        if centre_of is None:
+            views.append(geometry(start, length))
+            centre = np.asarray(views[-1].centre, dtype=np.float64)
+        else:
+            centre = np.asarray(centre_of(start, length), dtype=np.float64)
+        distances = [np.linalg.norm(centre - c) for c in centres]
         if any(d > cfg.d_max for d in distances):
             return "centre_distance"
         if any(d < cfg.d_min for d in distances):
             return "centres_too_close"
-        views.append(view)
+        centres.append(centre)
+    if centre_of is not None:
+        views = [geometry(start, length) for start, length in intervals]
     overlap = overlap_matrix([view.keys for view in views])
     if not is_connected(overlap, cfg.eps_overlap, cfg.eps_overlap_max):
         return "disconnected"

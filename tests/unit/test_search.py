@@ -192,6 +192,27 @@ def test_minimum_centre_distance():
     assert_valid(result, cfg, 80, geometry)
 
 
+@pytest.mark.parametrize("proposal", ["local", "uniform"])
+def test_a_centre_callable_gives_the_same_result_and_spares_keys_of_rejected_attempts(proposal):
+    geometry, positions = road(120)
+    cfg = replace(SCAN, n_min=3, n_max=3, d_min=3.0, d_max=12.0, f_max=6, t_max=15)
+    plain = search_samples(120, geometry, cfg, np.random.default_rng(4), positions, proposal=proposal)
+    asked = []
+
+    def counted(start, length):
+        asked.append((start, length))
+        return geometry(start, length)
+
+    centres = search_samples(120, counted, cfg, np.random.default_rng(4), positions, proposal=proposal,
+                             centre=lambda start, length: geometry(start, length).centre)
+    assert [s.intervals for s in centres.samples] == [s.intervals for s in plain.samples]
+    assert all(np.array_equal(a.overlap, b.overlap) for a, b in zip(centres.samples, plain.samples))
+    assert centres.rejections == plain.rejections and centres.attempts == plain.attempts
+    assert plain.rejections.get("centre_distance", 0) + plain.rejections.get("centres_too_close", 0) > 0
+    # Keys are asked for only by the attempts that pass the centre checks (accepted or disconnected), 3 views each.
+    assert len(asked) == 3 * (len(plain.samples) + plain.rejections.get("disconnected", 0))
+
+
 def test_fallback_lowers_the_number_of_views():
     """Views see 3 m of road and all centres must lie within d_max = 2.5 m: at most 3 neighbouring keyframes
     fit. Drawing N in {4, 5} never succeeds; the fallback goes down to 3 or 2 views and succeeds."""
