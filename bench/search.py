@@ -1,6 +1,7 @@
-"""Acceptance rates of Algorithm 2 (curate.stages.search) per proposal and F rule, with the KITTI presets.
+"""Acceptance rates of Algorithm 2 (curate.stages.search) per proposal and F rule, with the KITTI presets,
+and the search's seconds per attempt at fixed F.
 
-    python -m bench.search [--keyframes 2000] [--targets 40] [--seed 0]
+    python -m bench.search [--keyframes 2000] [--targets 40] [--seed 0] [--band 40] [--timing-frames 8 60 600]
 
 A drive on a closed loop of --keyframes keyframes 0.5 m apart (KITTI's keyframe spacing), each keyframe
 seeing a 40 m wide band of ground around it (voxel keys at the preset's v_overlap, world frame). For the
@@ -8,27 +9,36 @@ KITTI scan and submap presets and each combination of proposal ("local", "unifor
 "uniform"), prints the accepted samples over the targets, the accepted share of all attempts, the rejection
 reasons, and the mean F of the accepted views. Synthetic geometry: the rates compare the rules, they are not
 KITTI's own.
+
+Then, for the KITTI submap preset with F fixed at each --timing-frames value (local proposal), the
+milliseconds per attempt of the search as the pipeline runs it (stages.sequence_search: keys from
+IntervalKeys, asked for only once an attempt's centres pass) against the same search asking for every
+view's keys as it places it (the search before `centre`), in one run; both give the same samples.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
 
 from curate.config import build_config
+from curate.stages.interval_keys import IntervalKeys
 from curate.stages.overlap import union_keys, voxel_keys
 from curate.stages.search import ViewGeometry, search_samples
 
 
-def loop_drive(n_keyframes: int, spacing: float, voxel: float):
-    """Keyframe positions on a circle and a geometry(start, length) of the union of their ground bands."""
+def loop_drive(n_keyframes: int, spacing: float, voxel: float, band: float = 40.0):
+    """Keyframe positions on a circle, a geometry(start, length) of the union of their ground bands
+    (`band` metres wide) and the keyframe_keys(i) it unites."""
     radius = n_keyframes * spacing / (2 * np.pi)
     angles = np.arange(n_keyframes) * spacing / radius
     positions = np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(n_keyframes)], axis=1)
-    offsets = np.stack(np.meshgrid(np.arange(-20, 20, voxel / 2), np.arange(-20, 20, voxel / 2)), -1).reshape(-1, 2)
+    side = np.arange(-band / 2, band / 2, voxel / 2)
+    offsets = np.stack(np.meshgrid(side, side), -1).reshape(-1, 2)
 
     @lru_cache(maxsize=None)
     def keyframe_keys(i: int) -> np.ndarray:
@@ -40,7 +50,43 @@ def loop_drive(n_keyframes: int, spacing: float, voxel: float):
         keys = union_keys([keyframe_keys(i) for i in range(start, start + length)])
         return ViewGeometry(keys, positions[start:start + length].mean(axis=0))
 
-    return positions, geometry
+    return positions, geometry, keyframe_keys
+
+
+def attempt_timing(n_keyframes: int, frames: list[int], targets: int, seed: int, band: float) -> None:
+    """ms per attempt at fixed F: keys only for attempts whose centres pass, against keys for every view placed."""
+    config = build_config("kitti", "submap")
+    voxel = config.search.overlap_voxel(config.features.voxel_size)
+    positions, _, keyframe_keys = loop_drive(n_keyframes, 0.5, voxel, band)
+    for i in range(n_keyframes):
+        keyframe_keys(i)  # the store's keys are read before the search in both
+    print(f"\nKITTI submap preset, local proposal, {n_keyframes} keyframes, {band:g} m ground band, "
+          f"{len(keyframe_keys(0))} keys per keyframe")
+    print("| F | attempts | attempts needing keys | ms per attempt | keys for every view placed [ms] | ratio |")
+    print("|---|---|---|---|---|---|")
+    for count in frames:
+        cfg = replace(config.search, f_min=count, f_max=count)
+        runs = {}
+        for lazy in (True, False):
+            interval_keys = IntervalKeys(n_keyframes, keyframe_keys)  # a fresh block cache for each, as a run has
+            asked = []
+
+            def centre(start: int, length: int) -> np.ndarray:
+                return positions[start:start + length].mean(axis=0)
+
+            def geometry(start: int, length: int) -> ViewGeometry:
+                asked.append(start)
+                return ViewGeometry(interval_keys.union(start, length), centre(start, length))
+
+            t0 = time.perf_counter()
+            result = search_samples(n_keyframes, geometry, cfg, np.random.default_rng(seed), positions, target=targets,
+                                    proposal="local", centre=centre if lazy else None)
+            runs[lazy] = (time.perf_counter() - t0, result, len(asked))
+        (lazy_s, result, asked), (eager_s, eager, _) = runs[True], runs[False]
+        assert [s.intervals for s in result.samples] == [s.intervals for s in eager.samples]
+        needing = len(result.samples) + result.rejections.get("disconnected", 0)
+        print(f"| {count} | {result.attempts} | {needing} ({asked} views) | {1e3 * lazy_s / result.attempts:.2f} "
+              f"| {1e3 * eager_s / result.attempts:.2f} | {eager_s / lazy_s:.1f}x |")
 
 
 def main() -> None:
@@ -48,11 +94,15 @@ def main() -> None:
     p.add_argument("--keyframes", type=int, default=2000)
     p.add_argument("--targets", type=int, default=40, help="target samples per run")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--band", type=float, default=40.0, help="metres of ground each keyframe sees (square side)")
+    p.add_argument("--timing-frames", type=int, nargs="*", default=[8, 60, 600], help="F of the timing table")
+    p.add_argument("--timing-targets", type=int, default=20)
     args = p.parse_args()
     print(f"{'kind':7} {'proposal':8} {'F':8} {'accepted':>9} {'per attempt':>11} {'mean F':>7}  rejections")
     for kind in ("scan", "submap"):
         config = build_config("kitti", kind)
-        positions, geometry = loop_drive(args.keyframes, 0.5, config.search.overlap_voxel(config.features.voxel_size))
+        positions, geometry, _ = loop_drive(args.keyframes, 0.5, config.search.overlap_voxel(config.features.voxel_size),
+                                            args.band)
         for proposal in ("local", "uniform"):
             for frames in ("gaussian", "uniform"):
                 if kind == "scan" and frames == "uniform":
@@ -64,6 +114,8 @@ def main() -> None:
                 print(f"{kind:7} {proposal:8} {frames:8} {len(result.samples):4}/{result.targets:<4} "
                       f"{len(result.samples) / max(result.attempts, 1):11.3f} "
                       f"{np.mean(lengths) if lengths else float('nan'):7.1f}  {dict(sorted(result.rejections.items()))}")
+    if args.timing_frames:
+        attempt_timing(args.keyframes, args.timing_frames, args.timing_targets, args.seed, args.band)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .overlap import union_keys
+from .overlap import merge_sorted_runs, union_keys
 
 
 class IntervalKeys:
@@ -33,16 +33,16 @@ class IntervalKeys:
         """Sorted unique keys of keyframes [start, start + length)."""
         if length < 1 or start < 0 or start + length > self.n:
             raise ValueError(f"interval keys: [{start}, {start + length}) is not a run of the {self.n} keyframes")
-        return union_keys([self._block(level, index) for level, index in blocks_of(start, start + length)])
+        return merge_sorted_runs([self._block(level, index) for level, index in blocks_of(start, start + length)])
 
     def _block(self, level: int, index: int) -> np.ndarray:
         if level == 0:
-            return self._keyframe_keys(index)
+            return union_keys([self._keyframe_keys(index)])  # checked: they come from the caller
         hit = self._blocks.get((level, index))
         if hit is not None:
             self._blocks.move_to_end((level, index))
             return hit
-        keys = union_keys([self._block(level - 1, 2 * index), self._block(level - 1, 2 * index + 1)])
+        keys = merge_sorted_runs([self._block(level - 1, 2 * index), self._block(level - 1, 2 * index + 1)])
         self._blocks[(level, index)] = keys
         self._held += keys.nbytes
         while self._held > self._cache_bytes:

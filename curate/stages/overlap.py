@@ -10,7 +10,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.sparse.csgraph import connected_components
 
 _BITS = 21  # per axis; three axes fill 63 bits of an int64
 _OFFSET = 1 << (_BITS - 1)  # voxel indices in [-2^20, 2^20) are stored shifted to be non-negative
@@ -54,9 +53,16 @@ def union_keys(keys_list: Sequence[np.ndarray]) -> np.ndarray:
 
     The inputs are sorted runs: a stable sort (timsort) merges them in about linear time, where
     np.unique's quicksort starts from scratch (~9x slower for 600 keyframes; bench/overlap.py)."""
+    return merge_sorted_runs([_checked(keys) for keys in keys_list])
+
+
+def merge_sorted_runs(keys_list: Sequence[np.ndarray]) -> np.ndarray:
+    """union_keys without checking its inputs (for keys this module made, as IntervalKeys' blocks)."""
     if len(keys_list) == 0:
         return np.empty(0, dtype=np.int64)
-    merged = np.sort(np.concatenate([_checked(keys) for keys in keys_list]), kind="stable")
+    if len(keys_list) == 1:
+        return keys_list[0]
+    merged = np.sort(np.concatenate(keys_list), kind="stable")
     first = np.empty(len(merged), dtype=bool)
     first[:1] = True
     np.not_equal(merged[1:], merged[:-1], out=first[1:])
@@ -132,8 +138,16 @@ def is_connected(matrix: np.ndarray, eps: float, eps_max: float = 1.0) -> bool:
     matrix = np.asarray(matrix, dtype=np.float64)
     if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1] or matrix.shape[0] == 0:
         raise ValueError(f"overlap: need a non-empty square overlap matrix, got shape {matrix.shape}")
-    n_components, _ = connected_components((matrix >= eps) & (matrix <= eps_max), directed=False)
-    return n_components == 1
+    edges = (matrix >= eps) & (matrix <= eps_max)
+    edges |= edges.T
+    # A sample's handful of views: growing the reached set costs microseconds, scipy's graph checks milliseconds.
+    reached = np.zeros(len(edges), dtype=bool)
+    reached[0] = True
+    while True:
+        grown = reached | edges[reached].any(axis=0)
+        if np.array_equal(grown, reached):
+            return bool(reached.all())
+        reached = grown
 
 
 def overlap_subsample(points: np.ndarray, max_points: int | None, rng: np.random.Generator) -> np.ndarray:
