@@ -14,11 +14,14 @@ Then, for the KITTI submap preset with F fixed at each --timing-frames value (lo
 milliseconds per attempt of the search as the pipeline runs it (stages.sequence_search: keys from
 IntervalKeys, asked for only once an attempt's centres pass) against the same search asking for every
 view's keys as it places it (the search before `centre`), in one run; both give the same samples.
+Run as a script against an older tree (`PYTHONPATH=OLD python bench/search.py`), whose search_samples has
+no `centre`, it prints the second column alone.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import time
 from dataclasses import replace
 from functools import lru_cache
@@ -67,7 +70,8 @@ def attempt_timing(n_keyframes: int, frames: list[int], targets: int, seed: int,
     for count in frames:
         cfg = replace(config.search, f_min=count, f_max=count)
         runs = {}
-        for lazy in (True, False):
+        has_centre = "centre" in inspect.signature(search_samples).parameters
+        for lazy in (True, False) if has_centre else (False,):
             interval_keys = IntervalKeys(n_keyframes, keyframe_keys)  # a fresh block cache for each, as a run has
             asked = []
 
@@ -80,9 +84,10 @@ def attempt_timing(n_keyframes: int, frames: list[int], targets: int, seed: int,
 
             t0 = time.perf_counter()
             result = search_samples(n_keyframes, geometry, cfg, np.random.default_rng(seed), positions, target=targets,
-                                    proposal="local", centre=centre if lazy else None)
+                                    proposal="local", **({"centre": centre} if lazy else {}))
             runs[lazy] = (time.perf_counter() - t0, result, len(asked))
-        (lazy_s, result, asked), (eager_s, eager, _) = runs[True], runs[False]
+        eager_s, eager, eager_asked = runs[False]
+        lazy_s, result, asked = runs.get(True, (float("nan"), eager, eager_asked))
         assert [s.intervals for s in result.samples] == [s.intervals for s in eager.samples]
         needing = len(result.samples) + result.rejections.get("disconnected", 0)
         print(f"| {count} | {result.attempts} | {needing} ({asked} views) | {1e3 * lazy_s / result.attempts:.2f} "

@@ -79,3 +79,25 @@ def test_bad_input_is_refused():
     for frames in ([], [3, 2], [1, 1], [-1, 0]):
         with pytest.raises(ValueError, match="ascending"):
             blocks.view(frames, np.eye(4))
+
+
+def test_a_worker_does_not_serve_blocks_of_a_store_written_again(tmp_path):
+    from curate.stages.keyframe_store import KeyframeRecord, KeyframeStore
+    from curate.tasks import _view_blocks
+
+    def write_store(seed):
+        store = KeyframeStore(tmp_path / "store")
+        for frame, (points, pose) in drive(8, seed=seed).items():
+            store.put_frame(KeyframeRecord(frame, pose, points, np.zeros(0, np.int64), np.zeros(3)))
+        return store
+
+    first = write_store(0)
+    frames = list(range(8))
+    reference = first.frame(4).pose
+    before = _view_blocks(first, 0.4).view(frames, reference)
+    first.remove()
+    second = write_store(1)
+    after = _view_blocks(second, 0.4).view(frames, reference)
+    records = [second.frame(f) for f in frames]
+    np.testing.assert_array_equal(after, accumulate_view([r.points for r in records], [r.pose for r in records], 4, 0.4))
+    assert not np.array_equal(before, after)
