@@ -14,8 +14,8 @@ Then, for the KITTI submap preset with F fixed at each --timing-frames value (lo
 milliseconds per attempt of the search as the pipeline runs it (stages.sequence_search: keys from
 IntervalKeys, asked for only once an attempt's centres pass) against the same search asking for every
 view's keys as it places it (the search before `centre`), in one run; both give the same samples.
-Run as a script against an older tree (`PYTHONPATH=OLD python bench/search.py`), whose search_samples has
-no `centre`, it prints the second column alone.
+Run against an older tree, whose search_samples has no `centre`, it prints the second column alone:
+`PYTHONPATH=OLD python -c "import runpy; runpy.run_path('bench/search.py', run_name='__main__')" ARGS`.
 """
 
 from __future__ import annotations
