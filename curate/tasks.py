@@ -32,7 +32,7 @@ from .stages.view_blocks import ViewBlocks
 from .timing import StageTimer
 
 _OPEN: dict = {}  # this process's opened source: {"spec": SourceSpec, "source": FrameSource}
-_BLOCKS: dict = {}  # this process's submap blocks (stages.view_blocks) of one store: {"at": (dir, v_d), "blocks": ...}
+_BLOCKS: dict = {}  # this process's submap blocks (stages.view_blocks) of one store: {"at": ..., "blocks": ViewBlocks}
 
 
 def init_worker(threads: int) -> None:

@@ -72,8 +72,8 @@ def search_samples(
 
     geometry(start, length): the view of keyframes [start, start + length) (cached by the caller).
     centre(start, length): the same view's centre alone, where the caller has it cheaper than its keys;
-    then an attempt that fails a centre distance never asks for any of its views' keys, and its cost does
-    not depend on F.
+    then an attempt that fails a centre distance never asks for any of its views' keys (no key merging,
+    whatever F), and the result is the same.
     keyframe_positions: (M, 3) world positions of the keyframes' sensors, needed by "local".
     target: samples to aim for; default target_count(M, cfg).
     N is drawn from U{n_min, min(n_max, M // f_min)}: more views than that can never be disjoint.
