@@ -202,6 +202,7 @@ def _submap_view(task: SampleTask, store: KeyframeStore, frames: list, timer: St
         if cached is not None and not config.output.store_dense:
             return None, cached.keypoints, cached.features, store.frame(frames[len(frames) // 2]).pose
         pose = store.frame(frames[len(frames) // 2]).pose
+    with timer("accumulation"):  # its own stage: the per-keyframe voxelization is "views" too
         view_points = _view_blocks(store, config.features.voxel_size).view(frames, pose)
     if cached is not None:
         return view_points, cached.keypoints, cached.features, pose
