@@ -37,13 +37,14 @@ from tqdm import tqdm
 from rap_model.seeding import rng
 
 from . import __version__
-from .archive import ArchiveError, SampleReader, ShardWriter, read_manifest, write_manifest
+from .archive import ArchiveError, ShardWriter, read_manifest, write_manifest
 from .archive.manifest import known_shards
 from .archive.shards import scan_completed
 from .config import KINDS, CurateConfig
 from .errors import CurationError
 from .output import OutputFolder, safe_name, shard_prefix
 from .pool import TaskPool
+from .report_figures import FigureDrawer, figure_names
 from .sources import PrepareContext, SourceSpec, source_type
 from .stages.features import descriptor_for, descriptor_id, descriptor_identity
 from .stages.keyframe_store import KeyframeStore
@@ -128,6 +129,7 @@ class CurationPipeline:
         for config in self.configs.values():  # a bad descriptor (weights file) fails here, before any work
             descriptor_for(config.descriptor)
         self.out.lock()  # one writer per output folder, for the whole run
+        self.figures = FigureDrawer()  # imports matplotlib while the run curates
         try:
             self.out.claim(self.configs)
             try:
@@ -144,6 +146,7 @@ class CurationPipeline:
                 raise
             self.write_manifest_and_report(stats, on_written)
         finally:
+            self.figures.close()
             self.out.release()
         return stats
 
@@ -361,7 +364,7 @@ class CurationPipeline:
                                   on_written: Callable[[list[SequenceStats]], None] | None = None) -> None:
         """Manifest over every complete shard in the folder (earlier runs' too), the report's summary,
         `on_written(stats)`, then the report's figures."""
-        from .report import figure_names, write_figures, write_summary
+        from .report import write_summary
 
         names = (_SHARD_FILE.match(p.name) for p in self.out.shards.glob("*.tar*"))
         prefixes = sorted({m.group(1) for m in names if m is not None})
@@ -378,8 +381,7 @@ class CurationPipeline:
         write_summary(self.out.report, samples, report_stats(stats), figure_names(samples))
         if on_written is not None:
             on_written(stats)
-        with SampleReader(self.out.root) as reader:
-            write_figures(self.out.report, samples, reader)
+        self.figures.draw(self.out.report, self.out.root, samples)
 
 
 _SHARD_FILE = re.compile(r"^(.+)-\d{6,}\.tar(\.json)?$")

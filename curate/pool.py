@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 import time
 from typing import Callable, Iterable, Iterator
 
@@ -20,6 +21,17 @@ from .tasks import init_worker
 # scipy and the sources, two workers sharing the 2-core development machine (bench/curate.py measures
 # the whole-run effect: `--workers 2` against `--workers 1` on the KITTI test frames).
 POOL_START_SECONDS = 3.0
+
+# What every worker imports, imported once in the forkserver that forks them instead of once per worker:
+# the tasks (sources, stages), open3d (init_worker), and of the descriptors those this process has
+# built (the pipeline builds the run's before any pool starts), so torch only for a learned one.
+WORKER_MODULES = ("curate.tasks", "open3d")
+DESCRIPTOR_MODULES = ("rap_model.features.fpfh", "rap_model.features.minispinnet")
+
+
+def forkserver_preload() -> list[str]:
+    built = [name for name in DESCRIPTOR_MODULES if name in sys.modules]
+    return ["__main__", "curate._forkserver_preload", *WORKER_MODULES, *built]
 
 
 def auto_workers() -> int:
@@ -73,10 +85,14 @@ class TaskPool:
 
     def _pooled(self, fn: Callable, tasks: list) -> Iterable:
         if self._pool is None:
-            # forkserver: workers start clean (no inherited open3d threads), cheaper than spawn.
-            # The forkserver and the workers die with this process (curate.parent_death).
+            # forkserver: workers start clean (no inherited open3d or torch threads: the forkserver only
+            # imports, it never computes), cheaper than spawn. The forkserver and the workers die with
+            # this process (curate.parent_death).
             context = mp.get_context("forkserver")
-            context.set_forkserver_preload(["__main__", "curate._forkserver_preload"])
+            context.set_forkserver_preload(forkserver_preload())
+            # The forkserver loads OpenMP (open3d, torch) before init_worker runs, and OpenMP reads its
+            # thread count from the environment once, at load: the forkserver inherits this one.
+            os.environ["OMP_NUM_THREADS"] = str(self.threads_per_worker)
             self._pool = context.Pool(self.workers, initializer=init_worker, initargs=(self.threads_per_worker,))
         return self._pool.imap(fn, tasks, chunksize=1)
 

@@ -23,9 +23,9 @@ import io
 import json
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -35,6 +35,9 @@ from rap_model.atomic_io import write_atomic
 from .errors import ArchiveError
 from .sample_format import MEMBERS, REQUIRED_MEMBERS, member_stem
 from .shards import KnownShard, ShardRecord
+
+if TYPE_CHECKING:  # pandas only where a table becomes a DataFrame (to_pandas): curate's workers never load it
+    import pandas as pd
 
 MANIFEST_FILE = "manifest.parquet"
 SHARDS_FILE = "shards.parquet"

@@ -16,7 +16,8 @@ from curate.archive import (
     sample_row,
     write_manifest,
 )
-from curate.report import format_summary, preview_figure, summarize, write_report
+from curate.report import format_summary, summarize, write_report
+from curate.report_figures import preview_figure
 
 EPS_OVERLAP = 0.05
 RUN_INFO = {"config": {"scan": {"search": {"eps_overlap": EPS_OVERLAP}}}, "seed": 0, "version": "0.1.0"}

@@ -1,0 +1,108 @@
+"""A helper process that imports its modules while the caller works, then runs one call when asked.
+
+Work at the end of a run that needs heavy imports of its own (matplotlib for the report's figures and
+the loss plot) then costs the run only the call itself: the child imported everything (and ran an
+optional warm-up, e.g. a first figure that loads the fonts) in parallel with the run.
+
+    helper = WarmProcess(["matplotlib.figure", "curate.report"], warm_up="curate.report:warm_up")
+    ...  # the run
+    failure = helper.call("curate.report:draw_report_figures", str(report_dir), str(root))
+    if failure is not None:  # the helper died (failure.raised False) or the call raised: do it here instead
+        ...
+
+Arguments and the reply are JSON. The child runs with the caller's sys.path and working directory; it
+ends when its call is done, when the caller closes it, or when the caller ends (its stdin closes).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from typing import NamedTuple
+
+_BOOT = ("import json, sys; sys.path[:] = json.loads(sys.argv[1]); "
+         "from rap_model.warm_process import serve; serve(json.loads(sys.argv[2]), sys.argv[3] or None)")
+
+
+class CallFailure(NamedTuple):
+    raised: bool  # the call raised (else the helper died, or never started, before it replied)
+    message: str
+
+
+def _function(target: str):
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def serve(modules: list[str], warm_up: str | None) -> None:
+    """The child's side: imports, warm-up, then one request from stdin, its reply on the original stdout
+    (anything the call prints goes to stderr, so it cannot garble the reply)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's: its end closes our stdin
+    reply = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
+    for module in modules:
+        importlib.import_module(module)
+    if warm_up:
+        _function(warm_up)()
+    line = sys.stdin.readline()
+    if not line:  # the caller ended or closed without a call
+        return
+    request = json.loads(line)
+    try:
+        _function(request["target"])(*request["args"])
+    except Exception as error:  # reported to the caller, which does the work itself and sees it there
+        answer = {"ok": False, "error": f"{type(error).__name__}: {error}"}
+    else:
+        answer = {"ok": True}
+    reply.write(json.dumps(answer) + "\n")
+    reply.flush()
+
+
+class WarmProcess:
+    def __init__(self, modules: list[str], warm_up: str | None = None, threads: int = 1):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        try:
+            self._process = subprocess.Popen(
+                [sys.executable, "-c", _BOOT, json.dumps(sys.path), json.dumps(list(modules)), warm_up or ""],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
+        except OSError as error:  # no process to be had (fork failed): the caller does the work itself
+            self._process, self._unavailable = None, f"the helper process did not start ({error})"
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._process is None else self._process.pid
+
+    def call(self, target: str, *args) -> CallFailure | None:
+        """Run `module:function`(*args) in the helper and wait for it; None when it ran, else what went
+        wrong (the helper had died, or the call raised). The helper ends after one call."""
+        if self._process is None:
+            return CallFailure(False, self._unavailable)
+        process, self._process, self._unavailable = self._process, None, "the helper process has already run its call"
+        # communicate: a helper that had died makes a broken pipe, which it ignores; then no reply.
+        line = process.communicate(json.dumps({"target": target, "args": list(args)}) + "\n")[0]
+        if not line:
+            return CallFailure(False, f"the helper process ended with exit status {process.returncode} before it replied")
+        try:
+            answer = json.loads(line)
+        except ValueError:
+            return CallFailure(False, f"the helper process replied {line[:200]!r}")
+        return None if answer["ok"] else CallFailure(True, answer["error"])
+
+    def close(self) -> None:
+        """End the helper if it has not run its call (a failed run)."""
+        if self._process is not None:
+            self._process.kill()
+            self._process.wait()
+            for pipe in (self._process.stdin, self._process.stdout):
+                pipe.close()
+            self._process, self._unavailable = None, "the helper process was closed"
+
+    def __enter__(self) -> WarmProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
