@@ -5,13 +5,12 @@ edges at the run's `config.<kind>.search.eps_overlap`, so that a person sees at 
 sample lie where they should and overlap as the graph claims.
 
 matplotlib is imported only to draw: curate prints its summary without it, and a
-rap_model.warm_process helper imports FIGURE_MODULES (and runs `warm_up`) while the run curates, then
-draws them all in one call (`draw_report_figures`).
+rap_model.warm_process helper imports FIGURE_MODULES (and draws a first figure) while the run curates,
+then draws them all in one call (`draw_report_figures`, FigureDrawer).
 """
 
 from __future__ import annotations
 
-import io
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -237,26 +236,13 @@ def draw_report_figures(report_dir: str, root: str) -> None:
         write_figures(report_dir, samples, reader)
 
 
-def warm_up() -> None:
-    """A first figure with text, drawn to memory: it loads the fonts and the Agg renderer, which
-    otherwise the first of the report's figures would pay for."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(2, 2), layout="constrained")
-    ax = fig.add_subplot()
-    ax.plot([0, 1], [0, 1], label="warm-up")
-    ax.set_title("warm-up")
-    ax.legend()
-    fig.savefig(io.BytesIO(), format="png", dpi=50)
-
-
 class FigureDrawer:
     """The report's figures, drawn by a helper process that a run starts first (it imports matplotlib
     while the run curates); in this process instead if the helper fails, so that a crashed helper
     costs time, not figures (and an error in the samples is raised here, as without a helper)."""
 
     def __init__(self) -> None:
-        self.helper = WarmProcess(list(FIGURE_MODULES), warm_up=f"{__name__}:warm_up")
+        self.helper = WarmProcess(list(FIGURE_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
 
     def draw(self, report_dir: Path, root: Path, samples: pd.DataFrame) -> None:
         failure = self.helper.call(f"{__name__}:draw_report_figures", str(report_dir), str(root))

@@ -4,9 +4,10 @@ Work at the end of a run that needs heavy imports of its own (matplotlib for the
 the loss plot) then costs the run only the call itself: the child imported everything (and ran an
 optional warm-up, e.g. a first figure that loads the fonts) in parallel with the run.
 
-    helper = WarmProcess(["matplotlib.figure", "curate.report"], warm_up="curate.report:warm_up")
+    helper = WarmProcess(["matplotlib.figure", "curate.report_figures"],
+                         warm_up="rap_model.warm_process:warm_up_matplotlib")
     ...  # the run
-    failure = helper.call("curate.report:draw_report_figures", str(report_dir), str(root))
+    failure = helper.call("curate.report_figures:draw_report_figures", str(report_dir), str(root))
     if failure is not None:  # the helper died (failure.raised False) or the call raised: do it here instead
         ...
 
@@ -22,6 +23,7 @@ import os
 import signal
 import subprocess
 import sys
+import weakref
 from typing import NamedTuple
 
 _BOOT = ("import json, sys; sys.path[:] = json.loads(sys.argv[1]); "
@@ -62,6 +64,29 @@ def serve(modules: list[str], warm_up: str | None) -> None:
     reply.flush()
 
 
+def warm_up_matplotlib() -> None:
+    """A warm-up for helpers that draw: a first figure with text, drawn to memory, loads the fonts and
+    the Agg renderer, which the first real figure would otherwise pay for."""
+    import io
+
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(2, 2), layout="constrained")
+    ax = fig.add_subplot()
+    ax.plot([0, 1], [0, 1], label="warm-up")
+    ax.set_title("warm-up")
+    ax.legend()
+    fig.savefig(io.BytesIO(), format="png", dpi=50)
+
+
+def _end(process: subprocess.Popen) -> None:
+    if process.returncode is None:
+        process.kill()
+        process.wait()
+    for pipe in (process.stdin, process.stdout):
+        pipe.close()
+
+
 class WarmProcess:
     def __init__(self, modules: list[str], warm_up: str | None = None, threads: int = 1):
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
@@ -71,6 +96,8 @@ class WarmProcess:
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
         except OSError as error:  # no process to be had (fork failed): the caller does the work itself
             self._process, self._unavailable = None, f"the helper process did not start ({error})"
+        else:  # a helper whose caller forgot it (a failed run in a long-lived process) ends with this object
+            weakref.finalize(self, _end, self._process)
 
     @property
     def pid(self) -> int | None:
@@ -95,10 +122,7 @@ class WarmProcess:
     def close(self) -> None:
         """End the helper if it has not run its call (a failed run)."""
         if self._process is not None:
-            self._process.kill()
-            self._process.wait()
-            for pipe in (self._process.stdin, self._process.stdout):
-                pipe.close()
+            _end(self._process)
             self._process, self._unavailable = None, "the helper process was closed"
 
     def __enter__(self) -> WarmProcess:

@@ -29,6 +29,7 @@ last record of a step counts), tensorboard/, checkpoints/, loss_curves.png (at t
 from __future__ import annotations
 
 import datetime
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,7 +64,7 @@ def train(config: TrainConfig, resume: str | None = None) -> TrainResult:
         # Some CPU kernels (the accumulating backward of indexing and embeddings) add concurrently with
         # more than one thread, so their float sums vary in the last bits between runs; their
         # deterministic variants make two CPU runs with the same thread count bit-identical.
-        torch.use_deterministic_algorithms(True, warn_only=True)
+        _deterministic_algorithms(True, warn_only=True)
     try:
         with StopSignals(config.loop.preempt_exit_timeout_s) as stop:
             found, problem = None, None
@@ -82,8 +83,18 @@ def train(config: TrainConfig, resume: str | None = None) -> TrainResult:
             return TrainResult(status, trainer.position, trainer.counters, trainer.last_loss, trainer.last_checkpoint,
                                trainer.out_dir, trainer.local_steps, trainer.local_tokens)
     finally:
-        torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
+        _deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
         dist.close()
+
+
+def _deterministic_algorithms(mode: bool, warn_only: bool) -> None:
+    """torch.use_deterministic_algorithms, without importing torch._inductor when nothing has: the public
+    function imports it (about 1.5 s of CPU, a fifth of a 15-step tiny run) only to pass the flag on to
+    code compiled by torch.compile, which training does not use; eager kernels read the flag set here."""
+    if "torch._inductor.config" in sys.modules:
+        torch.use_deterministic_algorithms(mode, warn_only=warn_only)
+    else:
+        torch._C._set_deterministic_algorithms(mode, warn_only=warn_only)
 
 
 def _find_resume(resume: str | None, directory: Path) -> tuple[Path, dict] | None:
