@@ -13,7 +13,7 @@ invocation, so that a shared machine's load affects both alike). Prints:
 - per tree, kind and recording: process wall, stage sum (stage seconds summed over workers, as the
   done marker records them), wall - stage sum ("no stage"), descriptor seconds, and everything but
   descriptor computation as a share of the wall (target <= 30 % on a >= 1,000-frame recording);
-  then the seconds of each stage;
+  then each process's CPU seconds, and the seconds of each stage;
 - per tree and kind, the exponent of each stage's seconds (and the wall's) against the number of frames,
   a least-squares slope in log-log (target <= 1.1 for submaps at fixed F).
 """
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -50,9 +51,11 @@ def run_curate(code: Path, dataset: list[str], root: Path, out: Path, kind: str,
     args = ["--dataset", *dataset, "--root", str(root), "--out", str(out), "--kind", kind, "--workers", workers,
             "--no-progress", *extra]
     env = dict(os.environ, PYTHONPATH=str(code), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", RUNNER, *args], capture_output=True, text=True, cwd=code, env=env)
     wall = time.perf_counter() - t0
+    cpu_after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise SystemExit(f"curate ({code}) failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
     done = [json.loads(p.read_text()) for p in sorted((out / "state").glob(f"*-{kind}.done.json"))]
@@ -61,7 +64,8 @@ def run_curate(code: Path, dataset: list[str], root: Path, out: Path, kind: str,
         for stage, value in marker["seconds"].items():
             seconds[stage] = seconds.get(stage, 0.0) + value
     return {"wall": wall, "seconds": seconds, "samples": sum(d["accepted"] for d in done),
-            "frames": sum(d["frames"] for d in done)}
+            "frames": sum(d["frames"] for d in done),
+            "cpu": sum(getattr(cpu_after, f) - getattr(cpu_before, f) for f in ("ru_utime", "ru_stime"))}
 
 
 def exponent(frames: list[int], values: list[float]) -> float:
@@ -146,6 +150,13 @@ def main() -> None:
                 print(f"| [{i}] | {kind} | {label} | {r['frames']} | {r['samples']} | {r['wall']:.2f} | {stage_sum:.2f} "
                       f"| {r['wall'] - stage_sum:.2f} | {descriptors:.2f} | {100 * (r['wall'] - descriptors) / r['wall']:.0f} % "
                       f"| {base['wall'] / r['wall']:.2f}x |")
+
+    print("\nCPU seconds of each curate process and the children it waited for (the report's helper; a pool's\n"
+          "workers are the forkserver's, and not counted): on a shared machine the wall follows its load, CPU less")
+    for kind in args.kind:
+        for _, _, label, _ in recordings:
+            print(f"{kind}, {label}: " + ", ".join(f"[{i}] {results[(i, kind, label)]['cpu']:.2f}"
+                                                   for i in range(len(args.code))))
 
     print("\nseconds per stage (summed over workers)")
     for kind in args.kind:

@@ -7,9 +7,10 @@ the baseline; trees alternate, so that a shared machine's load hits them alike) 
 data, made first as its header says (`curate synth` + `curate`, in --out). The process times
 `Trainer.train_step` (a wrapper installed before training starts, the only change to the run), and the
 metrics.jsonl records give the loop (run record to stop record). Prints per tree the medians of: wall,
-CPU seconds (the process and its children), seconds in training steps, in the loop (steps, validations,
-checkpoints), and outside training steps as a share of the wall (target <= 20 %), with the ratio of
-each tree's wall to the baseline's.
+CPU seconds (the process and its children), seconds in training steps, in the loop (steps and the
+validations and checkpoints the config asks for), the share of the wall outside training steps (target
+<= 20 %), the fixed cost outside the loop (imports, building, the loss plot) and its share, and the ratio
+of each tree's wall to the baseline's.
 """
 
 from __future__ import annotations
@@ -105,12 +106,12 @@ def main() -> None:
           f"{os.environ.get('OMP_NUM_THREADS', '1')}, medians of {args.repeats}; trees: "
           + ", ".join(f"[{i}] {c}" for i, c in enumerate(args.code)))
     print("| tree | steps | wall [s] | CPU [s] | in steps [s] | loop [s] | outside steps / wall | outside loop [s] "
-          "| wall ratio [0]/tree |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| outside loop / wall | wall ratio [0]/tree |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for i, m in median.items():
         print(f"| [{i}] | {m['steps']:.0f} | {m['wall']:.2f} | {m['cpu']:.2f} | {m['step_seconds']:.2f} | {m['loop']:.2f} "
               f"| {100 * (m['wall'] - m['step_seconds']) / m['wall']:.0f} % | {m['wall'] - m['loop']:.2f} "
-              f"| {median[0]['wall'] / m['wall']:.2f}x |")
+              f"| {100 * (m['wall'] - m['loop']) / m['wall']:.0f} % | {median[0]['wall'] / m['wall']:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -4,13 +4,14 @@ The previews read each sample's `meta["overlap"]` (N x N view overlap) and draw 
 edges at the run's `config.<kind>.search.eps_overlap`, so that a person sees at once whether the views of a
 sample lie where they should and overlap as the graph claims.
 
-matplotlib is imported only to draw: curate prints its summary without it, and a
-rap_model.warm_process helper imports FIGURE_MODULES (and draws a first figure) while the run curates,
-then draws them all in one call (`draw_report_figures`, FigureDrawer).
+matplotlib is imported only to draw: curate prints its summary without it, and FigureDrawer's
+rap_model.warm_process helpers import FIGURE_MODULES (and draw a first figure) while the run curates,
+then draw a share of the figures each (`draw_report_figures`).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -26,6 +27,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
 FIGURE_MODULES = ("pandas", "matplotlib.figure", "matplotlib.backends.backend_agg", "curate.report_figures")
+MAX_HELPERS = 2  # the report's 7 figures drawn by up to two helpers at once: more is start-up, not speed
 PREVIEW_POINTS_PER_VIEW = 20000  # enough to show the structure; more only slows the PNG down
 
 
@@ -206,53 +208,64 @@ def figure_names(samples: pd.DataFrame, n_previews: int = 4) -> list[str]:
     return ["views.png", "tokens.png", "overlap.png"] + [f"preview_{key}.png" for key in _preview_keys(samples, n_previews)]
 
 
-def write_figures(out_dir: str | Path, samples: pd.DataFrame, reader: SampleReader, n_previews: int = 4) -> list[Path]:
+def write_figures(out_dir: str | Path, samples: pd.DataFrame, reader: SampleReader, n_previews: int = 4,
+                  part: int = 0, parts: int = 1) -> list[Path]:
     """views.png, tokens.png, overlap.png and preview_<key>.png into out_dir (the slow part of the
-    report: curate draws them after it has printed the summary); returns the files written."""
+    report: curate draws them after it has printed the summary); returns the files written. With
+    `parts` > 1, the share `part` of them (previews dealt out first, as they cost the most), so that
+    `parts` processes draw them all at once."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     eps_overlap = _eps_overlap(reader.run_info)
-    written = []
-    for name, draw in (
-        ("views.png", lambda p: _views_figure(samples, p)),
-        ("tokens.png", lambda p: _tokens_figure(samples, p)),
-        ("overlap.png", lambda p: _overlap_figure(samples, min(eps_overlap.values()), p)),
-    ):
-        draw(out_dir / name)
-        written.append(out_dir / name)
-    for key in _preview_keys(samples, n_previews):
-        path = out_dir / f"preview_{key}.png"
+
+    def preview(key: str, path: Path) -> None:
         sample = reader.open(key)
         preview_figure(sample, eps_overlap.get(sample.meta.get("kind"), min(eps_overlap.values())), path)
-        written.append(path)
+
+    histograms = [("views.png", lambda p: _views_figure(samples, p)),
+                  ("tokens.png", lambda p: _tokens_figure(samples, p)),
+                  ("overlap.png", lambda p: _overlap_figure(samples, min(eps_overlap.values()), p))]
+    previews = [(f"preview_{key}.png", lambda p, key=key: preview(key, p)) for key in _preview_keys(samples, n_previews)]
+    written = []
+    for name, draw in histograms + previews if parts == 1 else (previews + histograms)[part::parts]:
+        draw(out_dir / name)
+        written.append(out_dir / name)
     return written
 
 
-def draw_report_figures(report_dir: str, root: str) -> None:
-    """write_figures for the curated folder `root` (its manifest, as written): the call a
-    rap_model.warm_process helper makes, with plain-string arguments."""
+def draw_report_figures(report_dir: str, root: str, part: int = 0, parts: int = 1) -> None:
+    """write_figures (the share `part` of `parts`) for the curated folder `root`, its manifest as
+    written: the call a rap_model.warm_process helper makes, with plain arguments."""
     samples = read_manifest(root)[0]
     with SampleReader(root) as reader:
-        write_figures(report_dir, samples, reader)
+        write_figures(report_dir, samples, reader, part=part, parts=parts)
 
 
 class FigureDrawer:
-    """The report's figures, drawn by a helper process that a run starts first (it imports matplotlib
-    while the run curates); in this process instead if the helper fails, so that a crashed helper
-    costs time, not figures (and an error in the samples is raised here, as without a helper)."""
+    """The report's figures, drawn by helper processes that a run starts first (they import matplotlib
+    while the run curates; two where two cores are free to draw at once); in this process instead, the
+    share of a helper that failed, so that a crashed helper costs time, not figures (and an error in the
+    samples is raised here, as without helpers)."""
 
     def __init__(self) -> None:
-        self.helper = WarmProcess(list(FIGURE_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
+        parts = min(MAX_HELPERS, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+        self.helpers = [WarmProcess(list(FIGURE_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
+                        for _ in range(parts)]
 
     def draw(self, report_dir: Path, root: Path, samples: pd.DataFrame) -> None:
-        failure = self.helper.call(f"{__name__}:draw_report_figures", str(report_dir), str(root))
-        if failure is None:
-            return
-        if not failure.raised:
-            print(f"curate: warning: {failure.message}; drawing the report's figures in this process",
-                  file=sys.stderr, flush=True)
-        with SampleReader(root) as reader:
-            write_figures(report_dir, samples, reader)
+        parts = len(self.helpers)
+        for part, helper in enumerate(self.helpers):
+            helper.send(f"{__name__}:draw_report_figures", str(report_dir), str(root), part, parts)
+        failed = [(part, failure) for part, failure in enumerate(helper.wait() for helper in self.helpers) if failure]
+        for part, failure in failed:
+            if not failure.raised:
+                print(f"curate: warning: {failure.message}; drawing its share of the report's figures in this "
+                      "process", file=sys.stderr, flush=True)
+        if failed:
+            with SampleReader(root) as reader:
+                for part, _ in failed:
+                    write_figures(report_dir, samples, reader, part=part, parts=parts)
 
     def close(self) -> None:
-        self.helper.close()
+        for helper in self.helpers:
+            helper.close()

@@ -88,7 +88,11 @@ def _end(process: subprocess.Popen) -> None:
 
 
 class WarmProcess:
+    """A child Python process importing `modules` (then running `warm_up`, a `module:function`) from its
+    start, for one call later (`call`, or `send` then `wait`). `threads`: its OMP_NUM_THREADS."""
+
     def __init__(self, modules: list[str], warm_up: str | None = None, threads: int = 1):
+        self._failure: CallFailure | None = None  # a call that could not be sent
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         try:
             self._process = subprocess.Popen(
@@ -104,13 +108,33 @@ class WarmProcess:
         return None if self._process is None else self._process.pid
 
     def call(self, target: str, *args) -> CallFailure | None:
-        """Run `module:function`(*args) in the helper and wait for it; None when it ran, else what went
-        wrong (the helper had died, or the call raised). The helper ends after one call."""
+        """Run `module:function`(*args) in the helper and wait for it: send, then wait."""
+        self.send(target, *args)
+        return self.wait()
+
+    def send(self, target: str, *args) -> None:
+        """Ask the helper to run `module:function`(*args), without waiting (several helpers then work at
+        once); `wait` gives the outcome. A helper runs one call."""
         if self._process is None:
-            return CallFailure(False, self._unavailable)
+            self._failure = CallFailure(False, self._unavailable)
+            return
+        try:
+            self._process.stdin.write(json.dumps({"target": target, "args": list(args)}) + "\n")
+            self._process.stdin.close()
+        except OSError:  # a broken pipe: it had died (wait finds no reply); the pipe is closed all the same
+            pass
+
+    def wait(self) -> CallFailure | None:
+        """The outcome of the call sent: None when it ran, else what went wrong (the helper had died, or
+        the call raised)."""
+        if self._process is None:
+            return self._failure or CallFailure(False, self._unavailable)
+        if not self._process.stdin.closed:
+            raise RuntimeError("WarmProcess.wait before send: the helper would wait for its call forever")
         process, self._process, self._unavailable = self._process, None, "the helper process has already run its call"
-        # communicate: a helper that had died makes a broken pipe, which it ignores; then no reply.
-        line = process.communicate(json.dumps({"target": target, "args": list(args)}) + "\n")[0]
+        line = process.stdout.read()
+        process.wait()
+        process.stdout.close()
         if not line:
             return CallFailure(False, f"the helper process ended with exit status {process.returncode} before it replied")
         try:

@@ -63,24 +63,35 @@ def test_the_helper_draws_every_figure_before_the_run_lets_go_of_out(synthetic, 
     out, seen = tmp_path / "out", {}
 
     def on_written(pipeline):  # the summary is out; the helper waits to draw
-        seen["pid"] = pipeline.figures.helper.pid
-        seen["alive"] = alive(seen["pid"])
+        seen["pids"] = [helper.pid for helper in pipeline.figures.helpers]
+        seen["alive"] = [alive(pid) for pid in seen["pids"]]
         seen["lock"] = (out / ".lock").read_text().split()[0]
         seen["figures"] = list((out / "report").glob("*.png"))
 
     run_pipeline(synthetic, out, on_written)
-    assert seen["alive"] and seen["lock"] == str(os.getpid()) and seen["figures"] == []
-    assert not alive(seen["pid"])  # it had drawn and ended before run() returned, i.e. under OUT's lock
+    assert seen["alive"] == [True] * len(seen["pids"]) and seen["lock"] == str(os.getpid()) and seen["figures"] == []
+    assert not any(alive(pid) for pid in seen["pids"])  # they had drawn and ended before run() returned: under the lock
     assert (out / ".lock").read_text() == ""  # released after that
     assert_complete_figures(out)
     assert "warning" not in capfd.readouterr().err
 
 
-def test_a_crashed_helper_does_not_lose_the_figures(synthetic, tmp_path, capfd):
-    run_pipeline(synthetic, tmp_path / "out", lambda pipeline: os.kill(pipeline.figures.helper.pid, signal.SIGKILL))
+@pytest.mark.parametrize("crashed", ["one", "every"])
+def test_a_crashed_helper_does_not_lose_the_figures(synthetic, tmp_path, capfd, crashed):
+    killed = []
+
+    def crash(pipeline):
+        helpers = pipeline.figures.helpers
+        for helper in helpers[:1] if crashed == "one" else helpers:
+            os.kill(helper.pid, signal.SIGKILL)
+            killed.append(helper.pid)
+
+    run_pipeline(synthetic, tmp_path / "out", crash)
     assert_complete_figures(tmp_path / "out")
-    assert ("curate: warning: the helper process ended with exit status -9 before it replied; drawing the report's "
-            "figures in this process") in capfd.readouterr().err
+    warning = ("curate: warning: the helper process ended with exit status -9 before it replied; drawing its share "
+               "of the report's figures in this process")
+    err = capfd.readouterr().err
+    assert killed and err.count(warning) == len(killed)
 
 
 def test_curate_never_imports_matplotlib_and_its_figures_are_complete_when_it_exits(synthetic, tmp_path):
