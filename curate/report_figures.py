@@ -5,8 +5,8 @@ edges at the run's `config.<kind>.search.eps_overlap`, so that a person sees at 
 sample lie where they should and overlap as the graph claims.
 
 matplotlib is imported only to draw: curate prints its summary without it, and FigureDrawer's
-rap_model.warm_process helpers import FIGURE_MODULES (and draw a first figure) while the run curates,
-then draw a share of the figures each (`draw_report_figures`).
+rap_model.warm_process helper imports FIGURE_MODULES (and draws a first figure) while the run curates,
+then draws them (`draw_report_figures`).
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from .archive import ArchiveError, Sample, SampleReader, read_manifest
 if TYPE_CHECKING:
     import pandas as pd
 
-FIGURE_MODULES = ("pandas", "matplotlib.figure", "matplotlib.backends.backend_agg", "curate.report_figures")
-MAX_HELPERS = 2  # the report's 7 figures drawn by up to two helpers at once: more is start-up, not speed
+FIGURE_MODULES = ("matplotlib.figure", "matplotlib.backends.backend_agg", "matplotlib.ticker")
+MAX_PARTS = 2  # the report's 7 figures drawn by up to two processes at once: more is start-up, not speed
 PREVIEW_POINTS_PER_VIEW = 20000  # enough to show the structure; more only slows the PNG down
 
 
@@ -233,39 +233,55 @@ def write_figures(out_dir: str | Path, samples: pd.DataFrame, reader: SampleRead
     return written
 
 
-def draw_report_figures(report_dir: str, root: str, part: int = 0, parts: int = 1) -> None:
-    """write_figures (the share `part` of `parts`) for the curated folder `root`, its manifest as
-    written: the call a rap_model.warm_process helper makes, with plain arguments."""
-    samples = read_manifest(root)[0]
-    with SampleReader(root) as reader:
-        write_figures(report_dir, samples, reader, part=part, parts=parts)
+def draw_report_figures(report_dir: str, root: str, parts: int = 1) -> None:
+    """write_figures for the curated folder `root` (its manifest as written), in `parts` processes at
+    once: this one and parts - 1 forks of it (matplotlib is loaded: a fork draws at once). The call a
+    rap_model.warm_process helper makes; a fork that fails has its share drawn here after the others."""
+    def share(part: int) -> None:
+        samples = read_manifest(root)[0]
+        with SampleReader(root) as reader:
+            write_figures(report_dir, samples, reader, part=part, parts=parts)
+
+    forks = {}
+    for part in range(1, parts):
+        pid = os.fork()
+        if pid == 0:  # a fork of the helper: draw, and leave without running anything of the helper's
+            code = 1
+            try:
+                share(part)
+                code = 0
+            finally:
+                os._exit(code)
+        forks[part] = pid
+    try:
+        share(0)
+    finally:  # no fork outlives the helper (the run waits for the helper alone, then lets go of OUT)
+        failed = [part for part, pid in forks.items() if os.waitpid(pid, 0)[1] != 0]
+    for part in failed:
+        share(part)
 
 
 class FigureDrawer:
-    """The report's figures, drawn by helper processes that a run starts first (they import matplotlib
-    while the run curates; two where two cores are free to draw at once); in this process instead, the
-    share of a helper that failed, so that a crashed helper costs time, not figures (and an error in the
-    samples is raised here, as without helpers)."""
+    """The report's figures, drawn by a helper process that a run starts first (it imports matplotlib
+    while the run curates, and forks itself to draw on two cores at once where there are two); in this
+    process instead if the helper fails, so that a crashed helper costs time, not figures (and an error
+    in the samples is raised here, as without a helper)."""
 
     def __init__(self) -> None:
-        parts = min(MAX_HELPERS, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
-        self.helpers = [WarmProcess(list(FIGURE_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
-                        for _ in range(parts)]
+        import pandas  # noqa: F401  (the run reads its manifest with it at the end: imported before the fork, shared)
+
+        self.parts = min(MAX_PARTS, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+        self.helper = WarmProcess(list(FIGURE_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
 
     def draw(self, report_dir: Path, root: Path, samples: pd.DataFrame) -> None:
-        parts = len(self.helpers)
-        for part, helper in enumerate(self.helpers):
-            helper.send(f"{__name__}:draw_report_figures", str(report_dir), str(root), part, parts)
-        failed = [(part, failure) for part, failure in enumerate(helper.wait() for helper in self.helpers) if failure]
-        for part, failure in failed:
-            if not failure.raised:
-                print(f"curate: warning: {failure.message}; drawing its share of the report's figures in this "
-                      "process", file=sys.stderr, flush=True)
-        if failed:
-            with SampleReader(root) as reader:
-                for part, _ in failed:
-                    write_figures(report_dir, samples, reader, part=part, parts=parts)
+        failure = self.helper.call(f"{__name__}:draw_report_figures", str(report_dir), str(root), self.parts)
+        if failure is None:
+            return
+        if not failure.raised:
+            print(f"curate: warning: {failure.message}; drawing the report's figures in this process",
+                  file=sys.stderr, flush=True)
+        with SampleReader(root) as reader:
+            write_figures(report_dir, samples, reader)
 
     def close(self) -> None:
-        for helper in self.helpers:
-            helper.close()
+        self.helper.close()

@@ -1,18 +1,22 @@
 """A helper process that imports its modules while the caller works, then runs one call when asked.
 
 Work at the end of a run that needs heavy imports of its own (matplotlib for the report's figures and
-the loss plot) then costs the run only the call itself: the child imported everything (and ran an
+the loss plot) then costs the run only the call itself: the helper imported everything (and ran an
 optional warm-up, e.g. a first figure that loads the fonts) in parallel with the run.
 
-    helper = WarmProcess(["matplotlib.figure", "curate.report_figures"],
-                         warm_up="rap_model.warm_process:warm_up_matplotlib")
+    helper = WarmProcess(["matplotlib.figure"], warm_up="rap_model.warm_process:warm_up_matplotlib")
     ...  # the run
     failure = helper.call("curate.report_figures:draw_report_figures", str(report_dir), str(root))
     if failure is not None:  # the helper died (failure.raised False) or the call raised: do it here instead
         ...
 
-Arguments and the reply are JSON. The child runs with the caller's sys.path and working directory; it
-ends when its call is done, when the caller closes it, or when the caller ends (its stdin closes).
+The helper is a fork of the caller, so what the caller has imported it has too, for free (a fresh
+interpreter would import numpy, pandas, ... again: a second of CPU that a busy machine pays in wall
+time). It only imports, draws and writes files: it never uses the caller's threads, its torch or its
+OpenMP pools, and it leaves by os._exit, so none of the caller's exit handlers or buffers run twice.
+Arguments and the reply are JSON over pipes. The helper ends when its call is done, when the caller
+closes it, or when the caller ends (the request pipe closes); where os.fork is missing there is no
+helper, and `call` says so (the caller then does the work itself).
 """
 
 from __future__ import annotations
@@ -21,13 +25,10 @@ import importlib
 import json
 import os
 import signal
-import subprocess
 import sys
+import traceback
 import weakref
 from typing import NamedTuple
-
-_BOOT = ("import json, sys; sys.path[:] = json.loads(sys.argv[1]); "
-         "from rap_model.warm_process import serve; serve(json.loads(sys.argv[2]), sys.argv[3] or None)")
 
 
 class CallFailure(NamedTuple):
@@ -40,17 +41,18 @@ def _function(target: str):
     return getattr(importlib.import_module(module), name)
 
 
-def serve(modules: list[str], warm_up: str | None) -> None:
-    """The child's side: imports, warm-up, then one request from stdin, its reply on the original stdout
-    (anything the call prints goes to stderr, so it cannot garble the reply)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's: its end closes our stdin
-    reply = os.fdopen(os.dup(1), "w")
-    os.dup2(2, 1)
+def _serve(modules: list[str], warm_up: str | None, requests: int, replies: int) -> None:
+    """The helper's side: imports, warm-up, then one request, its reply."""
+    for name in ("SIGTERM", "SIGHUP", "SIGUSR1", "SIGUSR2"):  # the caller's handlers (train's stop signals)
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's: its end closes our requests
     for module in modules:
         importlib.import_module(module)
     if warm_up:
         _function(warm_up)()
-    line = sys.stdin.readline()
+    with os.fdopen(requests, "r") as handle:
+        line = handle.readline()
     if not line:  # the caller ended or closed without a call
         return
     request = json.loads(line)
@@ -60,8 +62,8 @@ def serve(modules: list[str], warm_up: str | None) -> None:
         answer = {"ok": False, "error": f"{type(error).__name__}: {error}"}
     else:
         answer = {"ok": True}
-    reply.write(json.dumps(answer) + "\n")
-    reply.flush()
+    with os.fdopen(replies, "w") as handle:
+        handle.write(json.dumps(answer) + "\n")
 
 
 def warm_up_matplotlib() -> None:
@@ -79,33 +81,78 @@ def warm_up_matplotlib() -> None:
     fig.savefig(io.BytesIO(), format="png", dpi=50)
 
 
-def _end(process: subprocess.Popen) -> None:
-    if process.returncode is None:
-        process.kill()
-        process.wait()
-    for pipe in (process.stdin, process.stdout):
-        pipe.close()
+def _exit_status(status: int) -> int:
+    """As subprocess reports it: the exit code, or minus the signal that ended the process."""
+    return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+
+
+class _Helper:
+    def __init__(self, pid: int, requests: int, replies: int):
+        self.pid, self.requests, self.replies = pid, requests, replies
+        self.returncode: int | None = None
+
+    def end(self, kill: bool) -> None:
+        if self.returncode is None:
+            if kill:
+                try:
+                    os.kill(self.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            self.returncode = _exit_status(os.waitpid(self.pid, 0)[1])
+        for fd in (self.requests, self.replies):
+            if fd is not None:
+                os.close(fd)
+        self.requests = self.replies = None
+
+
+def _end_forgotten(helper: _Helper) -> None:
+    helper.end(kill=True)
 
 
 class WarmProcess:
-    """A child Python process importing `modules` (then running `warm_up`, a `module:function`) from its
+    """A fork of this process importing `modules` (then running `warm_up`, a `module:function`) from its
     start, for one call later (`call`, or `send` then `wait`). `threads`: its OMP_NUM_THREADS."""
 
     def __init__(self, modules: list[str], warm_up: str | None = None, threads: int = 1):
+        self._helper: _Helper | None = None
         self._failure: CallFailure | None = None  # a call that could not be sent
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        if not hasattr(os, "fork"):
+            self._unavailable = "the helper process did not start (no os.fork here)"
+            return
+        requests_read, requests_write = os.pipe()
+        replies_read, replies_write = os.pipe()
+        sys.stdout.flush()
+        sys.stderr.flush()
         try:
-            self._process = subprocess.Popen(
-                [sys.executable, "-c", _BOOT, json.dumps(sys.path), json.dumps(list(modules)), warm_up or ""],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
-        except OSError as error:  # no process to be had (fork failed): the caller does the work itself
-            self._process, self._unavailable = None, f"the helper process did not start ({error})"
-        else:  # a helper whose caller forgot it (a failed run in a long-lived process) ends with this object
-            weakref.finalize(self, _end, self._process)
+            pid = os.fork()
+        except OSError as error:  # no process to be had: the caller does the work itself
+            for fd in (requests_read, requests_write, replies_read, replies_write):
+                os.close(fd)
+            self._unavailable = f"the helper process did not start ({error})"
+            return
+        if pid == 0:  # the helper: never returns into the caller's code
+            code = 0
+            try:
+                os.close(requests_write)
+                os.close(replies_read)
+                os.environ["OMP_NUM_THREADS"] = str(threads)
+                _serve(list(modules), warm_up, requests_read, replies_write)
+            except BaseException:
+                traceback.print_exc()
+                code = 1
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+        os.close(requests_read)
+        os.close(replies_write)
+        self._helper = _Helper(pid, requests_write, replies_read)
+        # A helper whose caller forgot it (a failed run in a long-lived process) ends with this object.
+        weakref.finalize(self, _end_forgotten, self._helper)
 
     @property
     def pid(self) -> int | None:
-        return None if self._process is None else self._process.pid
+        return None if self._helper is None else self._helper.pid
 
     def call(self, target: str, *args) -> CallFailure | None:
         """Run `module:function`(*args) in the helper and wait for it: send, then wait."""
@@ -113,30 +160,35 @@ class WarmProcess:
         return self.wait()
 
     def send(self, target: str, *args) -> None:
-        """Ask the helper to run `module:function`(*args), without waiting (several helpers then work at
-        once); `wait` gives the outcome. A helper runs one call."""
-        if self._process is None:
+        """Ask the helper to run `module:function`(*args), without waiting; `wait` gives the outcome.
+        A helper runs one call."""
+        helper = self._helper
+        if helper is None:
             self._failure = CallFailure(False, self._unavailable)
             return
         try:
-            self._process.stdin.write(json.dumps({"target": target, "args": list(args)}) + "\n")
-            self._process.stdin.close()
-        except OSError:  # a broken pipe: it had died (wait finds no reply); the pipe is closed all the same
+            os.write(helper.requests, (json.dumps({"target": target, "args": list(args)}) + "\n").encode())
+        except OSError:  # a broken pipe: it had died (wait finds no reply)
             pass
+        os.close(helper.requests)
+        helper.requests = None
 
     def wait(self) -> CallFailure | None:
         """The outcome of the call sent: None when it ran, else what went wrong (the helper had died, or
         the call raised)."""
-        if self._process is None:
+        helper = self._helper
+        if helper is None:
             return self._failure or CallFailure(False, self._unavailable)
-        if not self._process.stdin.closed:
+        if helper.requests is not None:
             raise RuntimeError("WarmProcess.wait before send: the helper would wait for its call forever")
-        process, self._process, self._unavailable = self._process, None, "the helper process has already run its call"
-        line = process.stdout.read()
-        process.wait()
-        process.stdout.close()
+        self._helper, self._unavailable = None, "the helper process has already run its call"
+        chunks = []
+        while chunk := os.read(helper.replies, 65536):
+            chunks.append(chunk)
+        helper.end(kill=False)
+        line = b"".join(chunks).decode(errors="replace")
         if not line:
-            return CallFailure(False, f"the helper process ended with exit status {process.returncode} before it replied")
+            return CallFailure(False, f"the helper process ended with exit status {helper.returncode} before it replied")
         try:
             answer = json.loads(line)
         except ValueError:
@@ -145,9 +197,9 @@ class WarmProcess:
 
     def close(self) -> None:
         """End the helper if it has not run its call (a failed run)."""
-        if self._process is not None:
-            _end(self._process)
-            self._process, self._unavailable = None, "the helper process was closed"
+        if self._helper is not None:
+            self._helper.end(kill=True)
+            self._helper, self._unavailable = None, "the helper process was closed"
 
     def __enter__(self) -> WarmProcess:
         return self

@@ -16,6 +16,7 @@ from PIL import Image
 
 from curate.config import build_config
 from curate.pipeline import CurationPipeline, RunOptions
+from curate.report_figures import draw_report_figures
 from curate.sources import SourceSpec
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
@@ -63,42 +64,43 @@ def test_the_helper_draws_every_figure_before_the_run_lets_go_of_out(synthetic, 
     out, seen = tmp_path / "out", {}
 
     def on_written(pipeline):  # the summary is out; the helper waits to draw
-        seen["pids"] = [helper.pid for helper in pipeline.figures.helpers]
-        seen["alive"] = [alive(pid) for pid in seen["pids"]]
+        seen["pid"] = pipeline.figures.helper.pid
+        seen["alive"] = alive(seen["pid"])
         seen["lock"] = (out / ".lock").read_text().split()[0]
         seen["figures"] = list((out / "report").glob("*.png"))
 
     run_pipeline(synthetic, out, on_written)
-    assert seen["alive"] == [True] * len(seen["pids"]) and seen["lock"] == str(os.getpid()) and seen["figures"] == []
-    assert not any(alive(pid) for pid in seen["pids"])  # they had drawn and ended before run() returned: under the lock
+    assert seen["alive"] and seen["lock"] == str(os.getpid()) and seen["figures"] == []
+    assert not alive(seen["pid"])  # it had drawn and ended before run() returned, i.e. under OUT's lock
     assert (out / ".lock").read_text() == ""  # released after that
     assert_complete_figures(out)
     assert "warning" not in capfd.readouterr().err
 
 
-@pytest.mark.parametrize("crashed", ["one", "every"])
-def test_a_crashed_helper_does_not_lose_the_figures(synthetic, tmp_path, capfd, crashed):
-    killed = []
-
-    def crash(pipeline):
-        helpers = pipeline.figures.helpers
-        for helper in helpers[:1] if crashed == "one" else helpers:
-            os.kill(helper.pid, signal.SIGKILL)
-            killed.append(helper.pid)
-
-    run_pipeline(synthetic, tmp_path / "out", crash)
+def test_a_crashed_helper_does_not_lose_the_figures(synthetic, tmp_path, capfd):
+    run_pipeline(synthetic, tmp_path / "out", lambda pipeline: os.kill(pipeline.figures.helper.pid, signal.SIGKILL))
     assert_complete_figures(tmp_path / "out")
-    warning = ("curate: warning: the helper process ended with exit status -9 before it replied; drawing its share "
-               "of the report's figures in this process")
-    err = capfd.readouterr().err
-    assert killed and err.count(warning) == len(killed)
+    assert ("curate: warning: the helper process ended with exit status -9 before it replied; drawing the report's "
+            "figures in this process") in capfd.readouterr().err
 
 
-def test_curate_never_imports_matplotlib_and_its_figures_are_complete_when_it_exits(synthetic, tmp_path):
+def test_figures_drawn_in_two_processes_at_once_are_those_drawn_in_one(synthetic, tmp_path):
+    out = tmp_path / "out"
+    run_pipeline(synthetic, out, lambda pipeline: None)
+    names = assert_complete_figures(out)
+    draw_report_figures(str(tmp_path / "one"), str(out), 1)
+    draw_report_figures(str(tmp_path / "two"), str(out), 2)
+    for name in names:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(names)
+
+
+def test_curate_never_imports_matplotlib_nor_torch_for_fpfh_and_its_figures_are_complete_when_it_exits(synthetic,
+                                                                                                      tmp_path):
     runner = ("import sys\n"
               "from curate.cli import main\n"
               "rc = main(sys.argv[1:])\n"
-              "print('matplotlib' in sys.modules, 'pandas' in sys.modules)\n"
+              "print('matplotlib' in sys.modules, 'torch' in sys.modules, 'pandas' in sys.modules)\n"
               "sys.exit(rc)\n")
     args = ["--dataset", "synthetic", "--root", str(synthetic), "--out", str(tmp_path / "out"), "--workers", "1",
             "--no-progress", "--descriptor", "fpfh", "--set", "features.voxel_size=0.5",
@@ -106,5 +108,5 @@ def test_curate_never_imports_matplotlib_and_its_figures_are_complete_when_it_ex
     done = subprocess.run([sys.executable, "-c", runner, *args], capture_output=True, text=True, timeout=600,
                           env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
     assert done.returncode == 0, done.stderr
-    assert done.stdout.splitlines()[-1] == "False True"  # pandas: the manifest is read back for the summary
+    assert done.stdout.splitlines()[-1] == "False False True"  # pandas: the manifest read back for the summary
     assert_complete_figures(tmp_path / "out")

@@ -1,4 +1,4 @@
-"""The warm helper process: one call in a child that imported its modules first; its failures are reported,
+"""The warm helper process: one call in a fork that imported its modules first; its failures are reported,
 never lost or hung on."""
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def test_the_call_runs_in_the_helper_and_the_helper_ends(tmp_path):
 
 def test_what_the_call_prints_does_not_garble_the_reply(capfd):
     assert WarmProcess([]).call("builtins:print", "a line that looks like a reply: {\"ok\": false}") is None
-    assert "looks like a reply" in capfd.readouterr().err
+    assert "looks like a reply" in capfd.readouterr().out
 
 
 def test_a_call_that_raises_is_reported_with_its_error():
@@ -63,7 +63,7 @@ def test_a_helper_whose_imports_fail_is_reported(capfd):
 def test_a_warm_up_runs_before_the_call(tmp_path, capfd):
     helper = WarmProcess(["matplotlib.figure"], warm_up="rap_model.warm_process:warm_up_matplotlib")
     assert helper.call("builtins:print", "after the warm-up") is None
-    assert "after the warm-up" in capfd.readouterr().err
+    assert "after the warm-up" in capfd.readouterr().out
 
 
 def test_close_ends_a_helper_that_was_not_called():
