@@ -128,8 +128,14 @@ class CurationPipeline:
         (the slow part), so that a caller shows the summary without waiting; all of it holds OUT's lock."""
         for config in self.configs.values():  # a bad descriptor (weights file) fails here, before any work
             descriptor_for(config.descriptor)
-        self.out.lock()  # one writer per output folder, for the whole run
-        self.figures = FigureDrawer()  # imports matplotlib while the run curates
+        # The report's helper imports matplotlib while the run curates; a fork of this process, it starts
+        # before OUT's lock is taken, so that it never holds the lock (a killed run's lock is free at once).
+        self.figures = FigureDrawer()
+        try:
+            self.out.lock()  # one writer per output folder, for the whole run
+        except BaseException:
+            self.figures.close()
+            raise
         try:
             self.out.claim(self.configs)
             try:

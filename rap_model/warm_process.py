@@ -14,6 +14,7 @@ The helper is a fork of the caller, so what the caller has imported it has too, 
 interpreter would import numpy, pandas, ... again: a second of CPU that a busy machine pays in wall
 time). It only imports, draws and writes files: it never uses the caller's threads, its torch or its
 OpenMP pools, and it leaves by os._exit, so none of the caller's exit handlers or buffers run twice.
+It holds every file the caller had open when it started: start it before taking a lock.
 Arguments and the reply are JSON over pipes. The helper ends when its call is done, when the caller
 closes it, or when the caller ends (the request pipe closes); where os.fork is missing there is no
 helper, and `call` says so (the caller then does the work itself).
@@ -43,10 +44,11 @@ def _function(target: str):
 
 def _serve(modules: list[str], warm_up: str | None, requests: int, replies: int) -> None:
     """The helper's side: imports, warm-up, then one request, its reply."""
-    for name in ("SIGTERM", "SIGHUP", "SIGUSR1", "SIGUSR2"):  # the caller's handlers (train's stop signals)
+    # Signals are the caller's (Ctrl-C, SLURM's preemption signal to every process of the job, train's
+    # stop handlers inherited with the fork): the helper ends when the caller does, as its requests close.
+    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGUSR1", "SIGUSR2"):
         if hasattr(signal, name):
-            signal.signal(getattr(signal, name), signal.SIG_DFL)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's: its end closes our requests
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     for module in modules:
         importlib.import_module(module)
     if warm_up:
