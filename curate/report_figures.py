@@ -270,7 +270,8 @@ class FigureDrawer:
     def __init__(self) -> None:
         import pandas  # noqa: F401  (the run reads its manifest with it at the end: imported before the fork, shared)
 
-        self.parts = min(MAX_PARTS, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        self.parts = min(MAX_PARTS, cores)
         self.helper = WarmProcess(list(FIGURE_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
 
     def draw(self, report_dir: Path, root: Path, samples: pd.DataFrame) -> None:
