@@ -13,7 +13,8 @@ invocation, so that a shared machine's load affects both alike). Prints:
 - per tree, kind and recording: process wall, stage sum (stage seconds summed over workers, as the
   done marker records them), wall - stage sum ("no stage"), descriptor seconds, and everything but
   descriptor computation as a share of the wall (target <= 30 % on a >= 1,000-frame recording);
-  then each process's CPU seconds, and the seconds of each stage;
+  then each process's CPU seconds, the seconds after its summary (the report's figures), and the
+  seconds of each stage;
 - per tree and kind, the exponent of each stage's seconds (and the wall's) against the number of frames,
   a least-squares slope in log-log (target <= 1.1 for submaps at fixed F).
 """
@@ -53,18 +54,26 @@ def run_curate(code: Path, dataset: list[str], root: Path, out: Path, kind: str,
     env = dict(os.environ, PYTHONPATH=str(code), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", RUNNER, *args], capture_output=True, text=True, cwd=code, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", RUNNER, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=code, env=env)
+    summary_at, lines = None, []
+    for line in proc.stdout:  # the summary's last line says the figures come next: the report's share of the wall
+        lines.append(line)
+        if summary_at is None and line.startswith(f"wrote {out}/manifest.parquet"):
+            summary_at = time.perf_counter()
+    stderr = proc.stderr.read()
+    proc.wait()
     wall = time.perf_counter() - t0
     cpu_after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
-        raise SystemExit(f"curate ({code}) failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+        raise SystemExit(f"curate ({code}) failed:\n{''.join(lines)[-2000:]}\n{stderr[-4000:]}")
     done = [json.loads(p.read_text()) for p in sorted((out / "state").glob(f"*-{kind}.done.json"))]
     seconds: dict[str, float] = {}
     for marker in done:
         for stage, value in marker["seconds"].items():
             seconds[stage] = seconds.get(stage, 0.0) + value
     return {"wall": wall, "seconds": seconds, "samples": sum(d["accepted"] for d in done),
-            "frames": sum(d["frames"] for d in done),
+            "frames": sum(d["frames"] for d in done), "after_summary": t0 + wall - (summary_at or t0 + wall),
             "cpu": sum(getattr(cpu_after, f) - getattr(cpu_before, f) for f in ("ru_utime", "ru_stime"))}
 
 
@@ -156,6 +165,11 @@ def main() -> None:
     for kind in args.kind:
         for _, _, label, _ in recordings:
             print(f"{kind}, {label}: " + ", ".join(f"[{i}] {results[(i, kind, label)]['cpu']:.2f}"
+                                                   for i in range(len(args.code))))
+    print("\nseconds from the summary printed to the process's end (the report's figures, drawn while OUT is held)")
+    for kind in args.kind:
+        for _, _, label, _ in recordings:
+            print(f"{kind}, {label}: " + ", ".join(f"[{i}] {results[(i, kind, label)]['after_summary']:.2f}"
                                                    for i in range(len(args.code))))
 
     print("\nseconds per stage (summed over workers)")
