@@ -11,7 +11,6 @@ then draws them (`draw_report_figures`).
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,7 +26,6 @@ if TYPE_CHECKING:
     import pandas as pd
 
 FIGURE_MODULES = ("matplotlib.figure", "matplotlib.backends.backend_agg", "matplotlib.ticker")
-MAX_PARTS = 2  # the report's 7 figures drawn by up to two processes at once: more is start-up, not speed
 PREVIEW_POINTS_PER_VIEW = 20000  # enough to show the structure; more only slows the PNG down
 
 
@@ -208,74 +206,48 @@ def figure_names(samples: pd.DataFrame, n_previews: int = 4) -> list[str]:
     return ["views.png", "tokens.png", "overlap.png"] + [f"preview_{key}.png" for key in _preview_keys(samples, n_previews)]
 
 
-def write_figures(out_dir: str | Path, samples: pd.DataFrame, reader: SampleReader, n_previews: int = 4,
-                  part: int = 0, parts: int = 1) -> list[Path]:
+def write_figures(out_dir: str | Path, samples: pd.DataFrame, reader: SampleReader, n_previews: int = 4) -> list[Path]:
     """views.png, tokens.png, overlap.png and preview_<key>.png into out_dir (the slow part of the
-    report: curate draws them after it has printed the summary); returns the files written. With
-    `parts` > 1, the share `part` of them (previews dealt out first, as they cost the most), so that
-    `parts` processes draw them all at once."""
+    report: curate draws them after it has printed the summary); returns the files written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     eps_overlap = _eps_overlap(reader.run_info)
-
-    def preview(key: str, path: Path) -> None:
-        sample = reader.open(key)
-        preview_figure(sample, eps_overlap.get(sample.meta.get("kind"), min(eps_overlap.values())), path)
-
-    histograms = [("views.png", lambda p: _views_figure(samples, p)),
-                  ("tokens.png", lambda p: _tokens_figure(samples, p)),
-                  ("overlap.png", lambda p: _overlap_figure(samples, min(eps_overlap.values()), p))]
-    previews = [(f"preview_{key}.png", lambda p, key=key: preview(key, p)) for key in _preview_keys(samples, n_previews)]
     written = []
-    for name, draw in histograms + previews if parts == 1 else (previews + histograms)[part::parts]:
+    for name, draw in (
+        ("views.png", lambda p: _views_figure(samples, p)),
+        ("tokens.png", lambda p: _tokens_figure(samples, p)),
+        ("overlap.png", lambda p: _overlap_figure(samples, min(eps_overlap.values()), p)),
+    ):
         draw(out_dir / name)
         written.append(out_dir / name)
+    for key in _preview_keys(samples, n_previews):
+        path = out_dir / f"preview_{key}.png"
+        sample = reader.open(key)
+        preview_figure(sample, eps_overlap.get(sample.meta.get("kind"), min(eps_overlap.values())), path)
+        written.append(path)
     return written
 
 
-def draw_report_figures(report_dir: str, root: str, parts: int = 1) -> None:
-    """write_figures for the curated folder `root` (its manifest as written), in `parts` processes at
-    once: this one and parts - 1 forks of it (matplotlib is loaded: a fork draws at once). The call a
-    rap_model.warm_process helper makes; a fork that fails has its share drawn here after the others."""
-    def share(part: int) -> None:
-        samples = read_manifest(root)[0]
-        with SampleReader(root) as reader:
-            write_figures(report_dir, samples, reader, part=part, parts=parts)
-
-    forks = {}
-    for part in range(1, parts):
-        pid = os.fork()
-        if pid == 0:  # a fork of the helper: draw, and leave without running anything of the helper's
-            code = 1
-            try:
-                share(part)
-                code = 0
-            finally:
-                os._exit(code)
-        forks[part] = pid
-    try:
-        share(0)
-    finally:  # no fork outlives the helper (the run waits for the helper alone, then lets go of OUT)
-        failed = [part for part, pid in forks.items() if os.waitpid(pid, 0)[1] != 0]
-    for part in failed:
-        share(part)
+def draw_report_figures(report_dir: str, root: str) -> None:
+    """write_figures for the curated folder `root` (its manifest as written): the call a
+    rap_model.warm_process helper makes, with plain arguments."""
+    samples = read_manifest(root)[0]
+    with SampleReader(root) as reader:
+        write_figures(report_dir, samples, reader)
 
 
 class FigureDrawer:
     """The report's figures, drawn by a helper process that a run starts first (it imports matplotlib
-    while the run curates, and forks itself to draw on two cores at once where there are two); in this
-    process instead if the helper fails, so that a crashed helper costs time, not figures (and an error
-    in the samples is raised here, as without a helper)."""
+    while the run curates); in this process instead if the helper fails, so that a crashed helper costs
+    time, not figures (and an error in the samples is raised here, as without a helper)."""
 
     def __init__(self) -> None:
         import pandas  # noqa: F401  (the run reads its manifest with it at the end: imported before the fork, shared)
 
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        self.parts = min(MAX_PARTS, cores)
         self.helper = WarmProcess(list(FIGURE_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
 
     def draw(self, report_dir: Path, root: Path, samples: pd.DataFrame) -> None:
-        failure = self.helper.call(f"{__name__}:draw_report_figures", str(report_dir), str(root), self.parts)
+        failure = self.helper.call(f"{__name__}:draw_report_figures", str(report_dir), str(root))
         if failure is None:
             return
         if not failure.raised:

@@ -16,7 +16,6 @@ from PIL import Image
 
 from curate.config import build_config
 from curate.pipeline import CurationPipeline, RunOptions
-from curate.report_figures import draw_report_figures
 from curate.sources import SourceSpec
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
@@ -82,17 +81,6 @@ def test_a_crashed_helper_does_not_lose_the_figures(synthetic, tmp_path, capfd):
     assert_complete_figures(tmp_path / "out")
     assert ("curate: warning: the helper process ended with exit status -9 before it replied; drawing the report's "
             "figures in this process") in capfd.readouterr().err
-
-
-def test_figures_drawn_in_two_processes_at_once_are_those_drawn_in_one(synthetic, tmp_path):
-    out = tmp_path / "out"
-    run_pipeline(synthetic, out, lambda pipeline: None)
-    names = assert_complete_figures(out)
-    draw_report_figures(str(tmp_path / "one"), str(out), 1)
-    draw_report_figures(str(tmp_path / "two"), str(out), 2)
-    for name in names:
-        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
-    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(names)
 
 
 def test_curate_never_imports_matplotlib_nor_torch_for_fpfh_and_its_figures_are_complete_when_it_exits(synthetic,
