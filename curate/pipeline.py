@@ -37,13 +37,14 @@ from tqdm import tqdm
 from rap_model.seeding import rng
 
 from . import __version__
-from .archive import ArchiveError, SampleReader, ShardWriter, read_manifest, write_manifest
+from .archive import ArchiveError, ShardWriter, read_manifest, write_manifest
 from .archive.manifest import known_shards
 from .archive.shards import scan_completed
 from .config import KINDS, CurateConfig
 from .errors import CurationError
 from .output import OutputFolder, safe_name, shard_prefix
 from .pool import TaskPool
+from .report_figures import FigureDrawer, figure_names
 from .sources import PrepareContext, SourceSpec, source_type
 from .stages.features import descriptor_for, descriptor_id, descriptor_identity
 from .stages.keyframe_store import KeyframeStore
@@ -127,7 +128,14 @@ class CurationPipeline:
         (the slow part), so that a caller shows the summary without waiting; all of it holds OUT's lock."""
         for config in self.configs.values():  # a bad descriptor (weights file) fails here, before any work
             descriptor_for(config.descriptor)
-        self.out.lock()  # one writer per output folder, for the whole run
+        # The report's helper imports matplotlib while the run curates; a fork of this process, it starts
+        # before OUT's lock is taken, so that it never holds the lock (a killed run's lock is free at once).
+        self.figures = FigureDrawer()
+        try:
+            self.out.lock()  # one writer per output folder, for the whole run
+        except BaseException:
+            self.figures.close()
+            raise
         try:
             self.out.claim(self.configs)
             try:
@@ -144,6 +152,7 @@ class CurationPipeline:
                 raise
             self.write_manifest_and_report(stats, on_written)
         finally:
+            self.figures.close()
             self.out.release()
         return stats
 
@@ -333,7 +342,7 @@ class CurationPipeline:
                                   on_written: Callable[[list[SequenceStats]], None] | None = None) -> None:
         """Manifest over every complete shard in the folder (earlier runs' too), the report's summary,
         `on_written(stats)`, then the report's figures."""
-        from .report import figure_names, write_figures, write_summary
+        from .report import write_summary
 
         names = (_SHARD_FILE.match(p.name) for p in self.out.shards.glob("*.tar*"))
         prefixes = sorted({m.group(1) for m in names if m is not None})
@@ -350,8 +359,7 @@ class CurationPipeline:
         write_summary(self.out.report, samples, report_stats(stats), figure_names(samples))
         if on_written is not None:
             on_written(stats)
-        with SampleReader(self.out.root) as reader:
-            write_figures(self.out.report, samples, reader)
+        self.figures.draw(self.out.report, self.out.root, samples)
 
 
 _SHARD_FILE = re.compile(r"^(.+)-\d{6,}\.tar(\.json)?$")
