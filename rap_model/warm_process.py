@@ -25,8 +25,10 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import select
 import signal
 import sys
+import time
 import traceback
 import weakref
 from typing import NamedTuple
@@ -113,9 +115,11 @@ def _end_forgotten(helper: _Helper) -> None:
 
 class WarmProcess:
     """A fork of this process importing `modules` (then running `warm_up`, a `module:function`) from its
-    start, for one call later (`call`, or `send` then `wait`). `threads`: its OMP_NUM_THREADS."""
+    start, for one call later (`call`, or `send` then `wait`). `threads`: its OMP_NUM_THREADS;
+    `timeout_s`: how long `wait` waits for the reply."""
 
-    def __init__(self, modules: list[str], warm_up: str | None = None, threads: int = 1):
+    def __init__(self, modules: list[str], warm_up: str | None = None, threads: int = 1, timeout_s: float = 300.0):
+        self.timeout_s = float(timeout_s)  # `wait` gives up (and kills the helper) after this long
         self._helper: _Helper | None = None
         self._failure: CallFailure | None = None  # a call that could not be sent
         if not hasattr(os, "fork"):
@@ -184,9 +188,15 @@ class WarmProcess:
         if helper.requests is not None:
             raise RuntimeError("WarmProcess.wait before send: the helper would wait for its call forever")
         self._helper, self._unavailable = None, "the helper process has already run its call"
-        chunks = []
-        while chunk := os.read(helper.replies, 65536):
+        chunks, deadline = [], time.monotonic() + self.timeout_s
+        while (left := deadline - time.monotonic()) > 0 and select.select([helper.replies], [], [], left)[0]:
+            chunk = os.read(helper.replies, 65536)
+            if not chunk:
+                break
             chunks.append(chunk)
+        else:  # a fork of a threaded caller can deadlock (a lock held by one of its threads): never wait forever
+            helper.end(kill=True)
+            return CallFailure(False, f"the helper process did not reply within {self.timeout_s:g} s (killed)")
         helper.end(kill=False)
         line = b"".join(chunks).decode(errors="replace")
         if not line:

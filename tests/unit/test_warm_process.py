@@ -90,3 +90,14 @@ def test_the_helper_ends_with_its_caller(how):
     while alive(pid) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not alive(pid)
+
+
+def test_a_helper_that_never_replies_is_killed_after_the_timeout():
+    """A fork of a threaded process can deadlock; the caller then gives up instead of hanging."""
+    helper = WarmProcess([], timeout_s=1.0)
+    pid = helper.pid
+    start = time.monotonic()
+    failure = helper.call("time:sleep", 600)
+    assert time.monotonic() - start < 30
+    assert failure == CallFailure(False, "the helper process did not reply within 1 s (killed)")
+    assert not alive(pid)
