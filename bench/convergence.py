@@ -1,28 +1,44 @@
 """Convergence on the embedded synthetic data: does the model learn, and when does it pass the
 classical baseline?
 
-    OMP_NUM_THREADS=2 python -m bench.convergence --model small --steps 1200 --slices 6
-    OMP_NUM_THREADS=2 python -m bench.convergence --model tiny --steps 300 --slices 6 --val-samples 12
+    OMP_NUM_THREADS=1 python -m bench.convergence                      # tiny, 1500 steps, ~30 min on 1 core
+    python -m bench.convergence --rotation yaw_tilt --max-range 100    # RAP's own rule at the full range
 
-On two CPU cores shared with other jobs (load 6-8), `small` took about 25 s per step (20 steps of
-<= 2,000 tokens in 511 s) and `tiny` 2-7 s, so CPU runs there use `tiny` (unloaded: tiny 0.42 s).
-Measured (2026-12-24, tiny, 900 steps, 12 held-back samples, 167 edges): the training loss fell from
-~1.0 to ~0.15, but held-back edge success stayed at 0-0.6 % (identity 19.2 %, FPFH + RANSAC 88.0 %)
-and the median RE rose from 38 to 81 deg after step 300: on 30 training samples the model fits its
-training set and does not generalize to sequence 01. It did not pass the baseline.
-
-1. Data: the synthetic LiDAR recording (`curate synth`, sequences 00 and 01) curated into scan
-   samples with dense views (`output.store_dense`), made once under --work. The synthetic preset
-   validates on sequence 01: those samples are held back and never trained on.
-2. References, once: the identity (views left in place) and FPFH + RANSAC + ICP
-   (`train.baselines`) on the first --val-samples held-back samples.
+1. Data: the synthetic LiDAR recording (`curate synth`: --train-sequences scenes 00, 02, 03, ... and
+   sequence 01, --frames each) curated into scan samples with dense views (`output.store_dense`),
+   made once under --work. The synthetic preset validates on sequence 01: those samples are held
+   back and never trained on. Scans are cropped to --max-range (deskew.max_range).
+2. References, once (cached in --work/references.json by sample keys): the identity (views left in
+   place) and FPFH + RANSAC + ICP (`train.baselines`) on the first --val-samples held-back samples.
 3. Training: `train.loop.train` of --model (configs/tiny.yaml's loop, data and optimizer settings
    otherwise) for --steps optimizer steps in --slices equal slices, each slice resuming the run's
-   checkpoint. After each slice the raw (not EMA) weights register the same held-back samples with
-   the rigidity-forcing sampler, scored as `rap-eval --protocol paper` scores them (`train.evaluate`).
+   checkpoint. After each slice the raw (not EMA) weights register the held-back samples, and
+   --fit-samples training samples without augmentation, with the rigidity-forcing sampler, scored as
+   `rap-eval --protocol paper` scores them (`train.evaluate`).
 4. Output: the learning curve (edge and graph success at 15 deg / 2.5 %, pairwise success of the
    two-view samples by KITTI's criterion, median RE and TE) per slice beside the references, the
    seconds per training step, and convergence.png / convergence.json under --work.
+
+Measured 2026-12-25 on the 2-core development machine (no GPU) with the defaults: 7 training scenes
+of 40 frames (140 samples of 2-8 views of 300 keypoints, MiniSpinNet), 12 held-back samples (167
+edges), tiny, 8,000 tokens per step, 0.93 s per step on one core, 1500 steps in 23 min:
+
+    step                  300     600     900    1200    1500   identity   FPFH + RANSAC
+    held back: edge       0.0 %   3.0 %   4.2 %   3.0 %   4.2 %   25.8 %    100 %
+    held back: RE med    24.9    24.9    23.5    29.2    29.5     28.3 deg    0.03 deg
+    held back: TE med    22.0    15.9    14.2    14.8    15.8      9.7 m      0.005 m
+    fit (8 train): edge   1.7 %   1.7 %   4.2 %   5.9 %   6.7 %
+    fit: RE / TE med     24.6/26.8  25.3/19.0  22.5/16.2  16.7/17.8  15.5/15.5 deg/m
+
+The training loss falls from 1.1 to ~0.03 and the training samples' registration improves from slice to
+slice, the held-back samples' only in TE: within 1,500 CPU steps the model neither generalizes to
+sequence 01 nor passes the identity or FPFH + RANSAC. The defaults are the easiest setting tried:
+- `--rotation none` (views keep the rotations they were recorded with) at a 40 m crop;
+- RAP's rule, `--rotation yaw_tilt` (every view turned by a uniform yaw), at the full 100 m range: 0-1.8 %
+  up to step 600 with the median RE between 25 and 146 deg and no trend (2,000 tokens per step; 8,000:
+  1.2 % and 0 % at steps 100 and 200). There the canonical unit is 1.5 x the anchor's farthest keypoint
+  (~150 m), so a 5 m translation is 0.03 units, a faint signal beside the flow's unit noise;
+- `--rotation none` at 100 m, 2,000 tokens per step: 0-1.2 % up to step 600, median TE 18-22 m.
 """
 
 from __future__ import annotations
@@ -42,18 +58,40 @@ from rap_model.atomic_io import write_atomic
 ASSIGN = {"synthetic": "KITTI"}  # the synthetic recording is KITTI-like LiDAR: its pairs scored by KITTI's criterion
 
 
-def make_data(work: Path, frames: int) -> Path:
-    curated = work / "synthetic"
+def make_data(work: Path, frames: int, train_sequences: int, beta: float, max_range: float) -> Path:
+    """The curated set under work/, made once per (frames, sequences, beta, range): sequence 01 held back."""
+    sequences = ["01", *(f"{k:02d}" for k in [0, *range(2, train_sequences + 1)])]
+    curated = work / f"synthetic_f{frames}_s{train_sequences}_b{beta:g}_r{max_range:g}"
     if (curated / "manifest.parquet").is_file():
         return curated
-    recording = work / "recording"
-    steps = [["synth", "--out", str(recording), "--frames", str(frames), "--sequences", "00", "01", "--seed", "0"],
-             ["--dataset", "synthetic", "--root", str(recording), "--out", str(curated), "--workers", "1",
-              "--kind", "scan", "--seed", "0", "--set", "features.voxel_size=0.5", "--set",
-              "keyframes.min_distance=0.5", "--set", "output.store_dense=true"]]
+    recording = work / f"recording_f{frames}_s{train_sequences}"
+    steps = [["synth", "--out", str(recording), "--frames", str(frames), "--sequences", *sequences, "--seed", "0"],
+             ["--dataset", "synthetic", "--root", str(recording), "--out", str(curated), "--kind", "scan",
+              "--seed", "0", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
+              "--set", f"search.beta={beta}", "--set", f"deskew.max_range={max_range}",
+              "--set", "output.store_dense=true"]]
     for args in steps:
         subprocess.run([sys.executable, "-m", "curate.cli", *args], check=True, stdout=subprocess.DEVNULL)
     return curated
+
+
+def references(work: Path, samples) -> dict[str, dict]:
+    """The identity's and FPFH + RANSAC's curve points on `samples`, cached under work/ by sample keys
+    (RANSAC takes minutes; the samples and the baseline's settings fix its result)."""
+    from train.evaluate import evaluate_method
+
+    cache = work / "references.json"
+    keys = [s.sample.key for s in samples]
+    if cache.is_file():
+        stored = json.loads(cache.read_text())
+        if stored["keys"] == keys:
+            return stored["methods"]
+    methods = {}
+    for method in ("identity", "fpfh-ransac"):
+        methods[method] = curve_point(evaluate_method(method, samples, ASSIGN))
+        print(f"{method}: {methods[method]['seconds']:.1f} s")
+    write_atomic(cache, json.dumps({"keys": keys, "methods": methods}, indent=2) + "\n")
+    return methods
 
 
 def curve_point(result) -> dict:
@@ -73,25 +111,30 @@ def row(label: str, p: dict) -> str:
             f"{p['re_median_deg']:>10.2f} {p['te_median']:>10.3f}")
 
 
-def plot(curve: list[dict], references: dict[str, dict], path: Path) -> None:
+def plot(curve: list[dict], losses: dict[int, float], refs: dict[str, dict], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     steps = [p["step"] for p in curve]
-    figure, axes = plt.subplots(1, 3, figsize=(14, 4))
+    figure, axes = plt.subplots(1, 4, figsize=(18, 4))
+    axes[0].plot(sorted(losses), [losses[k] for k in sorted(losses)], color="black")
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel("training loss (per log window)")
     panels = (("edge_success", "edge success (15 deg / 2.5 %)"), ("re_median_deg", "median RE [deg]"),
               ("te_median", "median TE [m]"))
-    for ax, (key, label) in zip(axes, panels):
-        ax.plot(steps, [p[key] for p in curve], "o-", label="model")
-        for (name, ref), style in zip(references.items(), ("--", ":")):
-            ax.axhline(ref[key], linestyle=style, color="grey" if name == "identity" else "tab:red", label=name)
-        ax.set_xlabel("optimizer step")
+    for ax, (key, label) in zip(axes[1:], panels):
+        ax.plot(steps, [p["held_back"][key] for p in curve], "o-", label="model, held back")
+        ax.plot(steps, [p["fit"][key] for p in curve], "s--", alpha=0.7, label="model, training samples")
+        for (name, ref), style in zip(refs.items(), ("--", ":")):
+            ax.axhline(ref[key], linestyle=style, color="grey" if name == "identity" else "tab:red",
+                       label=f"{name}, held back")
         ax.set_ylabel(label)
+    for ax in axes:
+        ax.set_xlabel("optimizer step")
         ax.grid(True, alpha=0.3)
-    axes[0].plot(steps, [p["graph_success"] for p in curve], "s-", label="model, graph success")
-    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -99,12 +142,21 @@ def plot(curve: list[dict], references: dict[str, dict], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="small", help="rap_model.model config name (small, tiny, ...)")
-    parser.add_argument("--steps", type=int, default=1200, help="optimizer steps in total")
-    parser.add_argument("--slices", type=int, default=6, help="evaluations, after equal slices of the steps")
-    parser.add_argument("--val-samples", type=int, default=16, help="held-back samples registered per evaluation")
-    parser.add_argument("--frames", type=int, default=60, help="frames per synthetic sequence")
-    parser.add_argument("--max-tokens", type=int, default=2000, help="tokens per training batch")
+    parser.add_argument("--model", default="tiny", help="rap_model.model config name (tiny, small, ...)")
+    parser.add_argument("--steps", type=int, default=1500, help="optimizer steps in total")
+    parser.add_argument("--slices", type=int, default=5, help="evaluations, after equal slices of the steps")
+    parser.add_argument("--val-samples", type=int, default=12, help="held-back samples registered per evaluation")
+    parser.add_argument("--fit-samples", type=int, default=8,
+                        help="training samples registered per evaluation (without augmentation): the fit")
+    parser.add_argument("--frames", type=int, default=40, help="frames per synthetic sequence")
+    parser.add_argument("--train-sequences", type=int, default=7,
+                        help="synthetic sequences trained on (00, 02, 03, ...); 01 is held back")
+    parser.add_argument("--beta", type=float, default=0.5, help="search.beta: samples per keyframe")
+    parser.add_argument("--max-range", type=float, default=40.0,
+                        help="deskew.max_range [m]: the scans' crop (the synthetic LiDAR sees 100 m)")
+    parser.add_argument("--rotation", choices=("yaw_tilt", "so3", "none"), default="none",
+                        help="the manifest's training rotation (train.augment; the synthetic preset's is yaw_tilt)")
+    parser.add_argument("--max-tokens", type=int, default=8000, help="tokens per training batch")
     parser.add_argument("--sampling-steps", type=int, default=10, help="Euler steps of the sampler")
     parser.add_argument("--work", type=Path, default=Path("bench_out/convergence"))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="more training overrides")
@@ -119,27 +171,27 @@ def main() -> None:
     from train.distributed import init_distributed
     from train.evaluate import evaluate_method, load_eval_samples
     from train.loop import train
+    from train.plots import loss_curves
+    from train.runlog import read_metrics
 
     args.work.mkdir(parents=True, exist_ok=True)
-    data = make_data(args.work, args.frames)
-    samples = load_eval_samples([data], "val", args.val_samples)
-    print(f"held back: {len(samples)} samples of sequence 01, {sum(s.sample.n_views for s in samples)} views; "
-          f"two-view samples scored by KITTI's pairwise criterion")
-    references = {}
-    for method in ("identity", "fpfh-ransac"):
-        references[method] = curve_point(evaluate_method(method, samples, ASSIGN))
-        print(f"{method}: {references[method]['seconds']:.1f} s")
+    data = make_data(args.work, args.frames, args.train_sequences, args.beta, args.max_range)
+    held_back = load_eval_samples([data], "val", args.val_samples)
+    fit = load_eval_samples([data], "train", args.fit_samples)
+    print(f"held back: {len(held_back)} samples of sequence 01, {sum(s.sample.n_views for s in held_back)} views; "
+          f"fit: {len(fit)} training samples; two-view samples scored by KITTI's pairwise criterion")
+    refs = references(args.work, held_back)
 
     run_dir = args.work / f"run_{args.model}"
     shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run: an old one's checkpoints would be resumed
-    overrides = [f"data.manifests=[{{path: {data}}}]", f"out_dir={run_dir}", f"model.name={args.model}",
+    overrides = [f"data.manifests=[{{path: {data}, rotation: {args.rotation}}}]", f"out_dir={run_dir}", f"model.name={args.model}",
                  "loop.epochs=1000000", "loop.val_every=0", "loop.ckpt_every_steps=0", "loop.log_every=10",
                  "loop.tensorboard=false", "validation.loss_samples=0", "validation.sampling_samples=0",
                  f"data.max_tokens={args.max_tokens}", "optim.milestones_epochs=[]", *args.set]
     sampler = SamplerConfig(steps=args.sampling_steps)
     dist = init_distributed("cpu")
     curve, train_seconds = [], 0.0
-    header = f"{'':>16} {'edge':>8} {'graph':>8} {'pair':>8} {'RE med':>10} {'TE med':>10}"
+    header = f"{'':>22} {'edge':>8} {'graph':>8} {'pair':>8} {'RE med':>10} {'TE med':>10}"
     for k in range(1, args.slices + 1):
         step = round(k * args.steps / args.slices)
         config = load_config(Path("configs/tiny.yaml"), [*overrides, f"loop.max_steps={step}"])
@@ -149,29 +201,34 @@ def main() -> None:
         export = args.work / f"export_{args.model}"
         export_checkpoint(run_dir, "native", export, ema=False)
         model = load_checkpoint(export)
-        point = curve_point(evaluate_method("rap", samples, ASSIGN, model=model, sampler=sampler, dist=dist))
-        point.update(step=step, train_seconds=train_seconds, loss=result.last_loss)
+        point = {"step": step, "train_seconds": train_seconds, "loss": result.last_loss}
+        for name, samples in (("held_back", held_back), ("fit", fit)):
+            point[name] = curve_point(evaluate_method("rap", samples, ASSIGN, model=model, sampler=sampler, dist=dist))
         curve.append(point)
         print(f"slice {k}/{args.slices}: step {step}, train loss {result.last_loss:.4f}, "
               f"{train_seconds / step:.2f} s per step so far\n{header}")
-        for name, ref in references.items():
-            print(row(name, ref))
+        for name, ref in refs.items():
+            print(row(f"{name}, held back", ref))
         for p in curve:
-            print(row(f"step {p['step']}", p))
+            print(row(f"step {p['step']}, held back", p["held_back"]))
+            print(row(f"step {p['step']}, fit", p["fit"]))
         sys.stdout.flush()
 
-    plot(curve, references, args.work / "convergence.png")
-    passed = next((p["step"] for p in curve if p["edge_success"] > references["fpfh-ransac"]["edge_success"]), None)
-    rising = curve[-1]["edge_success"] > curve[0]["edge_success"]
+    losses = loss_curves(read_metrics(run_dir / "metrics.jsonl"))["train"]
+    plot(curve, losses, refs, args.work / "convergence.png")
+    baseline = refs["fpfh-ransac"]["edge_success"]
+    passed = next((p["step"] for p in curve if p["held_back"]["edge_success"] > baseline), None)
+    first, last = curve[0]["held_back"], curve[-1]["held_back"]
     write_atomic(args.work / "convergence.json", json.dumps(
-        {"model": args.model, "curve": curve, "references": references, "passed_baseline_at": passed,
-         "seconds_per_step": train_seconds / args.steps}, indent=2) + "\n")
+        {"model": args.model, "data": str(data), "args": {k: str(v) for k, v in vars(args).items()}, "curve": curve,
+         "references": refs, "passed_baseline_at": passed, "seconds_per_step": train_seconds / args.steps},
+        indent=2) + "\n")
     print(f"\nmodel {args.model}: {train_seconds / args.steps:.2f} s per training step (resumption included); "
-          f"edge success {'rose' if rising else 'did not rise'} from {curve[0]['edge_success']:.2%} "
-          f"(step {curve[0]['step']}) to {curve[-1]['edge_success']:.2%} (step {curve[-1]['step']}); "
-          + (f"first above FPFH + RANSAC ({references['fpfh-ransac']['edge_success']:.2%}) at step {passed}"
-             if passed is not None else
-             f"not above FPFH + RANSAC ({references['fpfh-ransac']['edge_success']:.2%}) within {args.steps} steps"))
+          f"held-back edge success {'rose' if last['edge_success'] > first['edge_success'] else 'did not rise'} "
+          f"from {first['edge_success']:.2%} (step {curve[0]['step']}) to {last['edge_success']:.2%} "
+          f"(step {curve[-1]['step']}), median RE {first['re_median_deg']:.1f} -> {last['re_median_deg']:.1f} deg; "
+          + (f"first above FPFH + RANSAC ({baseline:.2%}) at step {passed}" if passed is not None else
+             f"not above FPFH + RANSAC ({baseline:.2%}) within {args.steps} steps"))
     print(f"wrote {args.work / 'convergence.png'} and {args.work / 'convergence.json'}")
 
 
