@@ -1,18 +1,14 @@
 """Loss curves of a run, from its metrics.jsonl (`loss_curves`), and their plot (`plot_loss_curves`,
-the run's loss_curves.png; train.runlog draws it in a helper process that imported matplotlib while the
-run trained: PLOT_MODULES)."""
+the run's loss_curves.png, drawn by the trainer itself at the end: a helper process forked from a
+training rank would inherit its process-group sockets and could keep a dead rank's peers waiting)."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from rap_model.atomic_io import atomic_write
-from rap_model.warm_process import WarmProcess
 
 from .runlog import read_metrics
-
-PLOT_MODULES = ("matplotlib.figure", "matplotlib.backends.backend_agg", "train.plots")
 
 
 def loss_curves(records: list[dict]) -> dict[str, dict[int, float]]:
@@ -46,23 +42,3 @@ def plot_loss_curves(metrics_path: str | Path, png_path: str | Path) -> Path | N
         figure.savefig(handle, format="png", dpi=120)
     return Path(png_path)
 
-
-class LossPlotter:
-    """loss_curves.png, drawn by a helper process that the run starts first (it imports matplotlib while
-    the run trains, so the end of the run pays only for the drawing); in this process instead if the
-    helper fails, so that a crashed helper costs time, not the plot."""
-
-    def __init__(self) -> None:
-        self.helper = WarmProcess(list(PLOT_MODULES), warm_up="rap_model.warm_process:warm_up_matplotlib")
-
-    def plot(self, metrics_path: Path, png_path: Path) -> None:
-        failure = self.helper.call(f"{__name__}:plot_loss_curves", str(metrics_path), str(png_path))
-        if failure is None:
-            return
-        if not failure.raised:
-            print(f"rap-train: warning: {failure.message}; drawing {png_path.name} in this process",
-                  file=sys.stderr, flush=True)
-        plot_loss_curves(metrics_path, png_path)
-
-    def close(self) -> None:
-        self.helper.close()

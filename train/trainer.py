@@ -63,7 +63,7 @@ from .data import DatasetMixture, ManifestDataset, PlanBatchSampler, SampleIndex
 from .distributed import Distributed, StopSignals, requeue_slurm_job
 from .errors import TrainConfigError, TrainDataError
 from .planner import CostModel, EpochPlan, TokenBudgetPlanner
-from .plots import LossPlotter
+from .plots import plot_loss_curves
 from .runlog import RunLog
 from .validate import validate
 
@@ -167,7 +167,6 @@ class Trainer:
         self.local_steps = 0  # steps this rank ran forward and backward in (this process)
         self.local_tokens = 0
         self.log = RunLog(self.out_dir, enabled=dist.is_main, tensorboard=loop.tensorboard)
-        self.plotter = LossPlotter() if dist.is_main else None  # imports matplotlib while the run trains
         self.say(self.mixture.summary())
         self.say(rules_summary(self.index.manifests, self.canonicals))
         self.say(self.optimizers.groups.summary())
@@ -361,8 +360,8 @@ class Trainer:
         self.log.record("stop", self.position.global_step, {
             "status": status, **asdict(self.counters),
             "rank_steps": [steps for steps, _ in per_rank], "rank_tokens": [tokens for _, tokens in per_rank]})
-        if self.plotter is not None:
-            self.plotter.plot(self.log.metrics_path, self.out_dir / "loss_curves.png")
+        if self.dist.is_main:
+            plot_loss_curves(self.log.metrics_path, self.out_dir / "loss_curves.png")
         self.log.close()
 
     def record_train(self, window: dict, plan: EpochPlan) -> None:

@@ -1,17 +1,15 @@
-"""What rap-train does outside its training steps, kept off their path: the loss plot drawn by a warm
-helper process (and by the trainer itself when the helper crashed), deterministic algorithms without
-torch._inductor."""
+"""What rap-train does outside its training steps: the loss plot (matplotlib's Figure API, an atomic
+write) and deterministic algorithms set without importing torch._inductor."""
 
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 
 from PIL import Image
 
-from train.plots import LossPlotter
+from train.plots import plot_loss_curves
 from train.runlog import RunLog
 
 
@@ -31,30 +29,18 @@ def assert_png(path) -> None:
         image.load()
 
 
-def test_the_helper_draws_the_loss_curves(tmp_path, capfd):
+def test_the_loss_curves_are_a_png_written_atomically(tmp_path):
     log = write_metrics(tmp_path)
-    plotter = LossPlotter()
-    pid = plotter.helper.pid
-    plotter.plot(log.metrics_path, tmp_path / "loss_curves.png")
+    (tmp_path / "loss_curves.png").write_text("an older plot")
+    assert plot_loss_curves(log.metrics_path, tmp_path / "loss_curves.png") == tmp_path / "loss_curves.png"
     assert_png(tmp_path / "loss_curves.png")
-    assert plotter.helper.pid is None and not os.path.exists(f"/proc/{pid}")  # drawn there; it has ended
-    assert "warning" not in capfd.readouterr().err
-
-
-def test_a_crashed_helper_does_not_lose_the_plot(tmp_path, capfd):
-    log = write_metrics(tmp_path)
-    plotter = LossPlotter()
-    os.kill(plotter.helper.pid, signal.SIGKILL)
-    plotter.plot(log.metrics_path, tmp_path / "loss_curves.png")
-    assert_png(tmp_path / "loss_curves.png")
-    assert ("rap-train: warning: the helper process ended with exit status -9 before it replied; drawing "
-            "loss_curves.png in this process") in capfd.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["loss_curves.png", "metrics.jsonl"]  # no temporary left
 
 
 def test_nothing_to_plot_leaves_no_file(tmp_path):
     log = RunLog(tmp_path, enabled=True, tensorboard=False)
     log.record("run", 0, {"version": "x"})
-    LossPlotter().plot(log.metrics_path, tmp_path / "loss_curves.png")
+    assert plot_loss_curves(log.metrics_path, tmp_path / "loss_curves.png") is None
     assert not (tmp_path / "loss_curves.png").exists()
 
 
