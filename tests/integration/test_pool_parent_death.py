@@ -12,6 +12,7 @@ from pathlib import Path
 
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
+from processes import alive
 
 
 def descendants(pid: int) -> set[int]:
@@ -25,13 +26,6 @@ def descendants(pid: int) -> set[int]:
         found.update(children)
         pending += children
     return found
-
-
-def alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_kill_9_of_curate_leaves_no_worker(tmp_path):

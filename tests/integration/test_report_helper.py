@@ -19,6 +19,7 @@ from curate.pipeline import CurationPipeline, RunOptions
 from curate.sources import SourceSpec
 from curate.synth.layouts import write_synthetic
 from curate.synth.lidar import LidarModel
+from processes import alive
 
 FAST = {"features": {"voxel_size": 0.5}, "keyframes": {"min_distance": 0.5}, "descriptor": {"name": "fpfh"}}
 
@@ -28,14 +29,6 @@ def synthetic(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic")
     write_synthetic(root, frames=14, seed=3, sequences=("00",), lidar=LidarModel(beams=32, columns=900))
     return root
-
-
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as handle:
-            return handle.read().split(") ")[1][0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def assert_complete_figures(out: Path) -> list[str]:

@@ -13,14 +13,7 @@ import time
 import pytest
 
 from rap_model.warm_process import CallFailure, WarmProcess
-
-
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as handle:
-            return handle.read().split(") ")[1][0] != "Z"
-    except FileNotFoundError:
-        return False
+from processes import alive
 
 
 def test_the_call_runs_in_the_helper_and_the_helper_ends(tmp_path):
