@@ -91,6 +91,7 @@ class SearchConfig:
 class DeskewConfig:
     # "auto": on where the source has per-point time and is not deskewed already.
     mode: DeskewMode = "auto"
+    # The range crop min_range < |p| < max_range [m] of every frame, deskewed or not (after deskewing).
     min_range: float = 0.0
     max_range: float = 1000.0
 

@@ -23,7 +23,7 @@ from .archive import encode_sample, sample_row
 from .config import KINDS, CurateConfig
 from .errors import FrameError
 from .sources import SourceSpec
-from .stages.deskew import deskew_frame, wants_deskew
+from .stages.deskew import crop_frame, deskew_frame, wants_deskew
 from .stages.features import describe_view
 from .stages.keyframe_store import KeyframeRecord, KeyframeStore, ScanFeatures
 from .stages.overlap import overlap_subsample, voxel_keys
@@ -102,13 +102,15 @@ def prepare_keyframe(task: KeyframeTask) -> KeyframeResult:
         check_scan(frame.points, config, task.spec.sequence, task.frame)
         if wants_deskew(config.deskew, source.deskewed, frame):
             with timer("deskew"):
-                frame = deskew_frame(frame, *source.trajectory, config.deskew)
+                frame = deskew_frame(frame, *source.trajectory, config.deskew)  # cropped too
+        else:
+            frame = crop_frame(frame, config.deskew)
         with timer("views"):
             from rap_model.features.keypoints import voxel_downsample
 
             points = voxel_downsample(frame.points, config.features.voxel_size)
             if len(points) == 0:
-                raise FrameError(f"{task.spec.sequence}/{task.frame}: no points left after deskewing and voxelization",
+                raise FrameError(f"{task.spec.sequence}/{task.frame}: no points left after the range crop and voxelization",
                                  task.spec.sequence, task.frame)
             world = points.astype(np.float64) @ frame.pose[:3, :3].T + frame.pose[:3, 3]
             sampled = overlap_subsample(world, config.search.overlap_points,

@@ -131,11 +131,18 @@ def deskew_frame(frame: Frame, times: np.ndarray, poses: np.ndarray, cfg: Deskew
     if not (np.isfinite(points).all() and np.isfinite(point_time).all()):
         raise FrameError(f"{where}: non-finite points or point times", frame=frame.index)
     deskewed = deskew_points(points, point_time, frame.pose, times, poses)
-    kept = range_mask(deskewed, cfg.min_range, cfg.max_range)
-    return Frame(
-        index=frame.index,
-        time=frame.time,
-        pose=frame.pose,
-        points=deskewed if kept.all() else deskewed[kept],
-        point_time=None,
-    )
+    return crop_frame(Frame(index=frame.index, time=frame.time, pose=frame.pose, points=deskewed, point_time=None), cfg)
+
+
+def crop_frame(frame: Frame, cfg: DeskewConfig) -> Frame:
+    """The frame keeping only its points with cfg.min_range < |p| < cfg.max_range (order kept).
+
+    Every frame is cropped, deskewed or not: a sensor's range limit is a property of the data, not of
+    the motion correction (deskew_frame crops after undistorting, when the points are in the frame's
+    sensor frame)."""
+    points = np.asarray(frame.points)
+    kept = range_mask(points, cfg.min_range, cfg.max_range)
+    if kept.all():
+        return frame
+    point_time = None if frame.point_time is None else np.asarray(frame.point_time)[kept]
+    return Frame(index=frame.index, time=frame.time, pose=frame.pose, points=points[kept], point_time=point_time)

@@ -151,6 +151,18 @@ def test_synthetic_scan_and_submap_samples(synthetic, tmp_path):
                for v in SampleReader(out).open(key).meta["views"])
 
 
+def test_the_range_crop_applies_to_frames_that_are_not_deskewed(synthetic, tmp_path):
+    # The synthetic recording is undistorted (no per-point time): no deskewing, and the crop still applies.
+    out = tmp_path / "out"
+    assert curate("--dataset", "synthetic", "--root", synthetic, "--out", out, "--workers", 1,
+                  "--set", "deskew.max_range=25", "--set", "output.store_dense=true", *FAST) == 0
+    with SampleReader(out) as reader:
+        for key in reader.keys:
+            for view in reader.open(key).views():
+                assert np.linalg.norm(view.dense, axis=1).max() < 25.0, key
+                assert np.linalg.norm(view.keypoints, axis=1).max() < 25.0, key
+
+
 def test_same_seed_gives_same_samples_with_any_worker_count(synthetic, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     assert curate("--dataset", "synthetic", "--root", synthetic, "--out", one, "--workers", 1, *FAST) == 0

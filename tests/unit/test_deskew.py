@@ -6,7 +6,7 @@ from curate.config import DeskewConfig
 from curate.errors import FrameError
 from curate.frames import Frame
 from curate.sources.trajectory import interpolate_pose
-from curate.stages.deskew import deskew_frame, deskew_points, range_mask, wants_deskew
+from curate.stages.deskew import crop_frame, deskew_frame, deskew_points, range_mask, wants_deskew
 
 EPOCH = 1.7e9  # absolute timestamps, as recordings have them
 VELOCITY = np.array([8.0, 1.5, 0.2])  # m/s, world frame
@@ -186,3 +186,19 @@ def test_wants_deskew_modes():
     assert not wants_deskew(DeskewConfig(mode="auto"), False, untimed)
     assert wants_deskew(DeskewConfig(mode="on"), True, untimed)
     assert not wants_deskew(DeskewConfig(mode="off"), False, timed)
+
+
+def test_crop_frame_crops_a_frame_without_point_times_and_keeps_order():
+    points = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 30.0, 0.0], [2.0, 2.0, 1.0], [50.0, 0.0, 0.0]],
+                      dtype=np.float32)
+    frame = Frame(index=3, time=1.0, pose=np.eye(4), points=points)
+    out = crop_frame(frame, DeskewConfig(min_range=1.0, max_range=40.0))
+    np.testing.assert_array_equal(out.points, points[[1, 2, 3]])
+    assert (out.index, out.time, out.point_time) == (3, 1.0, None)
+
+
+def test_crop_frame_keeps_the_point_times_of_the_kept_points_and_returns_an_uncropped_frame_as_is():
+    points = np.array([[1.0, 0.0, 0.0], [20.0, 0.0, 0.0], [3.0, 0.0, 0.0]], dtype=np.float32)
+    frame = Frame(index=0, time=2.0, pose=np.eye(4), points=points, point_time=np.array([1.9, 1.95, 2.0]))
+    np.testing.assert_array_equal(crop_frame(frame, DeskewConfig(max_range=10.0)).point_time, [1.9, 2.0])
+    assert crop_frame(frame, DeskewConfig()) is frame
