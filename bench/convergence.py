@@ -65,14 +65,21 @@ def make_data(work: Path, frames: int, train_sequences: int, beta: float, max_ra
     if (curated / "manifest.parquet").is_file():
         return curated
     recording = work / f"recording_f{frames}_s{train_sequences}"
-    steps = [["synth", "--out", str(recording), "--frames", str(frames), "--sequences", *sequences, "--seed", "0"],
-             ["--dataset", "synthetic", "--root", str(recording), "--out", str(curated), "--kind", "scan",
-              "--seed", "0", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
-              "--set", f"search.beta={beta}", "--set", f"deskew.max_range={max_range}",
-              "--set", "output.store_dense=true"]]
-    for args in steps:
-        subprocess.run([sys.executable, "-m", "curate.cli", *args], check=True, stdout=subprocess.DEVNULL)
+    if not recording.is_dir():  # written aside and renamed: an interrupted write is not taken for a recording
+        partial = recording.with_name(recording.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        curate(["synth", "--out", str(partial), "--frames", str(frames), "--sequences", *sequences, "--seed", "0"])
+        partial.rename(recording)
+    # An interrupted curation resumes where it stopped (curate skips finished sequences).
+    curate(["--dataset", "synthetic", "--root", str(recording), "--out", str(curated), "--kind", "scan",
+            "--seed", "0", "--set", "features.voxel_size=0.5", "--set", "keyframes.min_distance=0.5",
+            "--set", f"search.beta={beta}", "--set", f"deskew.max_range={max_range}",
+            "--set", "output.store_dense=true"])
     return curated
+
+
+def curate(args: list[str]) -> None:
+    subprocess.run([sys.executable, "-m", "curate.cli", *args], check=True, stdout=subprocess.DEVNULL)
 
 
 def references(work: Path, samples) -> dict[str, dict]:
@@ -105,6 +112,31 @@ def curve_point(result) -> dict:
             "re_median_deg": float(np.median(re)), "te_median": float(np.median(te)), "seconds": result.seconds}
 
 
+def first_estimate_error(model, samples, device, seed: int = 0) -> float:
+    """The sampler's first clean estimate from pure noise (t = 1: x1 - v), its mean squared error against
+    the registered target x0 divided by mean |x0|^2 per coordinate, over `samples` canonicalized for
+    inference. 1 is what predicting every point at the centroid scores (the target is centred), 0 a
+    perfect registration in one step: the part of registration the model has learned, read from one
+    forward per sample and far less noisy than the success rate of a few hundred edges."""
+    import torch
+
+    from rap_model.canonical import canonicalize, pack_samples
+
+    generator = torch.Generator().manual_seed(seed)
+    error = target = 0.0
+    with torch.no_grad():
+        for s in samples:
+            views = s.sample.views()
+            canonical = canonicalize([v.keypoints for v in views], [v.features for v in views], s.sample.poses)
+            batch = pack_samples([canonical]).to(device)
+            x1 = torch.randn(batch.n_tokens, 3, generator=generator).to(device)
+            velocity = model(x1, torch.ones(1, device=device), batch.cond, batch.features, batch.scales, batch.anchor,
+                             batch.cu_views, batch.cu_samples).float()
+            error += float((x1 - velocity - batch.x0).square().sum())
+            target += float(batch.x0.square().sum())
+    return error / target
+
+
 def row(label: str, p: dict) -> str:
     pair = "-" if p["pair_success"] is None else f"{p['pair_success']:.2%}"
     return (f"{label:>16} {p['edge_success']:>8.2%} {p['graph_success']:>8.2%} {pair:>8} "
@@ -118,16 +150,18 @@ def plot(curve: list[dict], losses: dict[int, float], refs: dict[str, dict], pat
     import matplotlib.pyplot as plt
 
     steps = [p["step"] for p in curve]
-    figure, axes = plt.subplots(1, 4, figsize=(18, 4))
+    figure, axes = plt.subplots(1, 5, figsize=(22, 4))
     axes[0].plot(sorted(losses), [losses[k] for k in sorted(losses)], color="black")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("training loss (per log window)")
     panels = (("edge_success", "edge success (15 deg / 2.5 %)"), ("re_median_deg", "median RE [deg]"),
-              ("te_median", "median TE [m]"))
+              ("te_median", "median TE [m]"), ("first_estimate_error", "first estimate's error / centroid's"))
     for ax, (key, label) in zip(axes[1:], panels):
         ax.plot(steps, [p["held_back"][key] for p in curve], "o-", label="model, held back")
         ax.plot(steps, [p["fit"][key] for p in curve], "s--", alpha=0.7, label="model, training samples")
-        for (name, ref), style in zip(refs.items(), ("--", ":")):
+        if key == "first_estimate_error":
+            ax.axhline(1.0, linestyle="--", color="grey", label="every point at the centroid")
+        for (name, ref), style in zip(refs.items() if key in refs["identity"] else (), ("--", ":")):
             ax.axhline(ref[key], linestyle=style, color="grey" if name == "identity" else "tab:red",
                        label=f"{name}, held back")
         ax.set_ylabel(label)
@@ -158,6 +192,8 @@ def main() -> None:
                         help="the manifest's training rotation (train.augment; the synthetic preset's is yaw_tilt)")
     parser.add_argument("--max-tokens", type=int, default=8000, help="tokens per training batch")
     parser.add_argument("--sampling-steps", type=int, default=10, help="Euler steps of the sampler")
+    parser.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+                        help="training and registration device (auto: CUDA when present)")
     parser.add_argument("--work", type=Path, default=Path("bench_out/convergence"))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="more training overrides")
     args = parser.parse_args()
@@ -187,9 +223,9 @@ def main() -> None:
     overrides = [f"data.manifests=[{{path: {data}, rotation: {args.rotation}}}]", f"out_dir={run_dir}", f"model.name={args.model}",
                  "loop.epochs=1000000", "loop.val_every=0", "loop.ckpt_every_steps=0", "loop.log_every=10",
                  "loop.tensorboard=false", "validation.loss_samples=0", "validation.sampling_samples=0",
-                 f"data.max_tokens={args.max_tokens}", "optim.milestones_epochs=[]", *args.set]
+                 f"data.max_tokens={args.max_tokens}", "optim.milestones_epochs=[]", f"device={args.device}", *args.set]
     sampler = SamplerConfig(steps=args.sampling_steps)
-    dist = init_distributed("cpu")
+    dist = init_distributed(args.device)
     curve, train_seconds = [], 0.0
     header = f"{'':>22} {'edge':>8} {'graph':>8} {'pair':>8} {'RE med':>10} {'TE med':>10}"
     for k in range(1, args.slices + 1):
@@ -200,10 +236,11 @@ def main() -> None:
         train_seconds += time.perf_counter() - start
         export = args.work / f"export_{args.model}"
         export_checkpoint(run_dir, "native", export, ema=False)
-        model = load_checkpoint(export)
+        model = load_checkpoint(export).to(dist.device)
         point = {"step": step, "train_seconds": train_seconds, "loss": result.last_loss}
         for name, samples in (("held_back", held_back), ("fit", fit)):
             point[name] = curve_point(evaluate_method("rap", samples, ASSIGN, model=model, sampler=sampler, dist=dist))
+            point[name]["first_estimate_error"] = first_estimate_error(model, samples, dist.device)
         curve.append(point)
         print(f"slice {k}/{args.slices}: step {step}, train loss {result.last_loss:.4f}, "
               f"{train_seconds / step:.2f} s per step so far\n{header}")
@@ -212,6 +249,9 @@ def main() -> None:
         for p in curve:
             print(row(f"step {p['step']}, held back", p["held_back"]))
             print(row(f"step {p['step']}, fit", p["fit"]))
+        print("first estimate's error / centroid's (1 = nothing learned): "
+              + ", ".join(f"step {p['step']}: held back {p['held_back']['first_estimate_error']:.3f}, "
+                          f"fit {p['fit']['first_estimate_error']:.3f}" for p in curve))
         sys.stdout.flush()
 
     losses = loss_curves(read_metrics(run_dir / "metrics.jsonl"))["train"]
