@@ -85,18 +85,22 @@ def curate(args: list[str]) -> None:
 def references(work: Path, samples) -> dict[str, dict]:
     """The identity's and FPFH + RANSAC's curve points on `samples`, cached under work/ by sample keys
     (RANSAC takes minutes; the samples and the baseline's settings fix its result)."""
-    from train.evaluate import evaluate_method
+    from train.evaluate import MethodResult, estimate_poses
+    from train.protocols import score_sample
 
     cache = work / "references.json"
     keys = [s.sample.key for s in samples]
     if cache.is_file():
         stored = json.loads(cache.read_text())
-        if stored["keys"] == keys:
+        if stored["keys"] == keys and all("first_estimate_error" in m for m in stored["methods"].values()):
             return stored["methods"]
     methods = {}
     for method in ("identity", "fpfh-ransac"):
-        methods[method] = curve_point(evaluate_method(method, samples, ASSIGN))
-        print(f"{method}: {methods[method]['seconds']:.1f} s")
+        poses, seconds = estimate_poses(method, samples)
+        scores = [score_sample(s.sample, s.dataset, p, ASSIGN) for s, p in zip(samples, poses)]
+        methods[method] = curve_point(MethodResult(method, scores, seconds))
+        methods[method]["first_estimate_error"] = pose_estimate_error(samples, poses)
+        print(f"{method}: {seconds:.1f} s")
     write_atomic(cache, json.dumps({"keys": keys, "methods": methods}, indent=2) + "\n")
     return methods
 
@@ -137,6 +141,21 @@ def first_estimate_error(model, samples, device, seed: int = 0) -> float:
     return error / target
 
 
+def pose_estimate_error(samples, poses) -> float:
+    """`first_estimate_error` of the registration by `poses` (N, 4, 4) per sample: the registered target
+    those poses give, against the true one, in the same canonical frame."""
+    from rap_model.canonical import canonicalize
+
+    error = target = 0.0
+    for s, estimate in zip(samples, poses):
+        views = s.sample.views()
+        keypoints, features = [v.keypoints for v in views], [v.features for v in views]
+        truth = canonicalize(keypoints, features, s.sample.poses).x0
+        error += float(np.square(canonicalize(keypoints, features, estimate).x0 - truth).sum())
+        target += float(np.square(truth).sum())
+    return error / target
+
+
 def row(label: str, p: dict) -> str:
     pair = "-" if p["pair_success"] is None else f"{p['pair_success']:.2%}"
     return (f"{label:>16} {p['edge_success']:>8.2%} {p['graph_success']:>8.2%} {pair:>8} "
@@ -160,8 +179,8 @@ def plot(curve: list[dict], losses: dict[int, float], refs: dict[str, dict], pat
         ax.plot(steps, [p["held_back"][key] for p in curve], "o-", label="model, held back")
         ax.plot(steps, [p["fit"][key] for p in curve], "s--", alpha=0.7, label="model, training samples")
         if key == "first_estimate_error":
-            ax.axhline(1.0, linestyle="--", color="grey", label="every point at the centroid")
-        for (name, ref), style in zip(refs.items() if key in refs["identity"] else (), ("--", ":")):
+            ax.axhline(1.0, linestyle="-.", color="black", alpha=0.5, label="every point at the centroid")
+        for (name, ref), style in zip(refs.items(), ("--", ":")):
             ax.axhline(ref[key], linestyle=style, color="grey" if name == "identity" else "tab:red",
                        label=f"{name}, held back")
         ax.set_ylabel(label)
@@ -250,6 +269,8 @@ def main() -> None:
             print(row(f"step {p['step']}, held back", p["held_back"]))
             print(row(f"step {p['step']}, fit", p["fit"]))
         print("first estimate's error / centroid's (1 = nothing learned): "
+              + ", ".join(f"{name} {ref['first_estimate_error']:.3f}" for name, ref in refs.items()) + ", "
+
               + ", ".join(f"step {p['step']}: held back {p['held_back']['first_estimate_error']:.3f}, "
                           f"fit {p['fit']['first_estimate_error']:.3f}" for p in curve))
         sys.stdout.flush()
