@@ -7,6 +7,7 @@ worker's imports of open3d and the sources): a job that a pool cannot speed up n
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import sys
@@ -32,6 +33,20 @@ DESCRIPTOR_MODULES = ("rap_model.features.fpfh", "rap_model.features.minispinnet
 def forkserver_preload() -> list[str]:
     built = [name for name in DESCRIPTOR_MODULES if name in sys.modules]
     return ["__main__", "curate._forkserver_preload", *WORKER_MODULES, *built]
+
+
+@contextlib.contextmanager
+def environment(name: str, value: str):
+    """os.environ[name] = value inside the block, the previous value (or none) after it."""
+    previous = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = previous
 
 
 def auto_workers() -> int:
@@ -91,9 +106,10 @@ class TaskPool:
             context = mp.get_context("forkserver")
             context.set_forkserver_preload(forkserver_preload())
             # The forkserver loads OpenMP (open3d, torch) before init_worker runs, and OpenMP reads its
-            # thread count from the environment once, at load: the forkserver inherits this one.
-            os.environ["OMP_NUM_THREADS"] = str(self.threads_per_worker)
-            self._pool = context.Pool(self.workers, initializer=init_worker, initargs=(self.threads_per_worker,))
+            # thread count from the environment once, at load: the forkserver, started by the pool's
+            # first worker, inherits this one. Only for that start: this process's environment is left as it was.
+            with environment("OMP_NUM_THREADS", str(self.threads_per_worker)):
+                self._pool = context.Pool(self.workers, initializer=init_worker, initargs=(self.threads_per_worker,))
         return self._pool.imap(fn, tasks, chunksize=1)
 
     def close(self) -> None:

@@ -11,7 +11,6 @@ SourceSpec, never pickled) and its built descriptor (curate.stages.features).
 
 from __future__ import annotations
 
-import os
 import resource
 from dataclasses import dataclass
 
@@ -36,8 +35,9 @@ _BLOCKS: dict = {}  # this process's submap blocks (stages.view_blocks) of one s
 
 
 def init_worker(threads: int) -> None:
-    # open3d and kiss-icp start their own threads; one per worker keeps the pool from oversubscribing.
-    os.environ["OMP_NUM_THREADS"] = str(threads)
+    """The set-up of a process that runs tasks, a pool's worker or this one: open3d's threads (one per
+    worker keeps a pool from oversubscribing) and verbosity. OpenMP's thread count is set where a pool
+    starts (TaskPool), not here: in this process it would leak into everything started after the run."""
     import open3d as o3d
 
     o3d.utility.set_max_threads(threads)

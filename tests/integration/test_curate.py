@@ -163,11 +163,14 @@ def test_the_range_crop_applies_to_frames_that_are_not_deskewed(synthetic, tmp_p
                 assert np.linalg.norm(view.keypoints, axis=1).max() < 25.0, key
 
 
-def test_same_seed_gives_same_samples_with_any_worker_count(synthetic, tmp_path):
+def test_same_seed_gives_same_samples_with_any_worker_count(synthetic, tmp_path, monkeypatch):
     one, two = tmp_path / "one", tmp_path / "two"
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
     assert curate("--dataset", "synthetic", "--root", synthetic, "--out", one, "--workers", 1, *FAST) == 0
     assert curate("--dataset", "synthetic", "--root", synthetic, "--out", two, "--workers", 2, *FAST) == 0
     assert_same_samples(one, two)
+    # Workers get one OpenMP thread each, this process's environment (what it starts later) is left alone.
+    assert os.environ["OMP_NUM_THREADS"] == "3"
     other = tmp_path / "other"
     assert curate("--dataset", "synthetic", "--root", synthetic, "--out", other, "--workers", 1, "--seed", 7, *FAST) == 0
     assert [s["meta"]["views"] for s in samples_of(other).values()] != [s["meta"]["views"] for s in samples_of(one).values()]
