@@ -64,6 +64,16 @@ def assert_close_weights(a: Path, b: Path) -> None:
         torch.testing.assert_close(wa[key], wb[key], rtol=1e-4, atol=1e-5, msg=key)
 
 
+@pytest.fixture
+def ranks_threads():
+    """In-process training with the ranks' one thread (torchrun() gives them OMP_NUM_THREADS=1): a sum
+    split over another number of threads rounds differently, beyond the curves' tolerance."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def ddp_run(curated_synthetic, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ddp") / "run"
@@ -73,7 +83,8 @@ def ddp_run(curated_synthetic, tmp_path_factory) -> Path:
     return out
 
 
-def test_two_ranks_train_together_like_one_process_with_two_micro_batches(curated_synthetic, ddp_run, tmp_path):
+def test_two_ranks_train_together_like_one_process_with_two_micro_batches(curated_synthetic, ddp_run, tmp_path,
+                                                                            ranks_threads):
     history = read_metrics(ddp_run / "metrics.jsonl")
     run = next(r for r in history if r["kind"] == "run")
     assert (run["launcher"], run["world_size"]) == ("torchrun", 2)
@@ -93,7 +104,8 @@ def test_two_ranks_train_together_like_one_process_with_two_micro_batches(curate
     assert_close_weights(single, ddp_run)
 
 
-def test_a_signal_to_one_rank_stops_all_ranks_at_one_step(curated_synthetic, ddp_run, tmp_path, worker_pids):
+def test_a_signal_to_one_rank_stops_all_ranks_at_one_step(curated_synthetic, ddp_run, tmp_path, worker_pids,
+                                                        ranks_threads):
     out = tmp_path / "run"
     process = torchrun(curated_synthetic, out)
     deadline = time.monotonic() + 180
