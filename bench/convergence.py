@@ -193,7 +193,31 @@ def plot(curve: list[dict], losses: dict[int, float], refs: dict[str, dict], pat
     plt.close(figure)
 
 
+# The options that make a run what it is: --extend goes on only from a run that had the same ones.
+RUN_OPTIONS = ("model", "val_samples", "fit_samples", "frames", "train_sequences", "beta", "max_range", "rotation",
+               "max_tokens", "sampling_steps", "set")
+
+
+def extended_curve(args, parser) -> list[dict]:
+    """The curve of --work's last run, checked to be the start of the run --extend asks for."""
+    stored = args.work / "convergence.json"
+    if not stored.is_file():
+        parser.error(f"--extend: {stored} does not exist (no run to go on from)")
+    run = json.loads(stored.read_text())
+    differ = [name for name in RUN_OPTIONS if run["args"].get(name) != str(getattr(args, name))]
+    if differ:
+        parser.error(f"--extend: {stored} was made with other --{', --'.join(n.replace('_', '-') for n in differ)}")
+    curve = run["curve"]
+    slice_steps = round(int(run["args"]["steps"]) / int(run["args"]["slices"]))
+    done = curve[-1]["step"]
+    if round(args.steps / args.slices) != slice_steps or done >= args.steps:
+        parser.error(f"--extend: {stored} ends at step {done} with slices of {slice_steps} steps; ask for more "
+                     f"--steps in slices of that length (e.g. --steps {2 * done} --slices {2 * done // slice_steps})")
+    return curve
+
+
 def main() -> None:
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="tiny", help="rap_model.model config name (tiny, small, ...)")
     parser.add_argument("--steps", type=int, default=1500, help="optimizer steps in total")
@@ -215,6 +239,9 @@ def main() -> None:
                         help="training and registration device (auto: CUDA when present)")
     parser.add_argument("--work", type=Path, default=Path("bench_out/convergence"))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="more training overrides")
+    parser.add_argument("--extend", action="store_true",
+                        help="go on from --work's last run (its convergence.json and checkpoint) to --steps, with "
+                             "slices as long as that run's: the curve an uninterrupted run would give")
     args = parser.parse_args()
     if args.steps < args.slices or args.slices < 1:
         parser.error("--steps must be at least --slices >= 1")
@@ -238,16 +265,20 @@ def main() -> None:
     refs = references(args.work, held_back)
 
     run_dir = args.work / f"run_{args.model}"
-    shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run: an old one's checkpoints would be resumed
+    if args.extend:
+        curve = extended_curve(args, parser)
+    else:
+        curve = []
+        shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run: an old one's checkpoints would be resumed
     overrides = [f"data.manifests=[{{path: {data}, rotation: {args.rotation}}}]", f"out_dir={run_dir}", f"model.name={args.model}",
                  "loop.epochs=1000000", "loop.val_every=0", "loop.ckpt_every_steps=0", "loop.log_every=10",
                  "loop.tensorboard=false", "validation.loss_samples=0", "validation.sampling_samples=0",
                  f"data.max_tokens={args.max_tokens}", "optim.milestones_epochs=[]", f"device={args.device}", *args.set]
     sampler = SamplerConfig(steps=args.sampling_steps)
     dist = init_distributed(args.device)
-    curve, train_seconds = [], 0.0
+    train_seconds = curve[-1]["train_seconds"] if curve else 0.0
     header = f"{'':>22} {'edge':>8} {'graph':>8} {'pair':>8} {'RE med':>10} {'TE med':>10}"
-    for k in range(1, args.slices + 1):
+    for k in range(len(curve) + 1, args.slices + 1):
         step = round(k * args.steps / args.slices)
         config = load_config(Path("configs/tiny.yaml"), [*overrides, f"loop.max_steps={step}"])
         start = time.perf_counter()
@@ -274,16 +305,17 @@ def main() -> None:
               + ", ".join(f"step {p['step']}: held back {p['held_back']['first_estimate_error']:.3f}, "
                           f"fit {p['fit']['first_estimate_error']:.3f}" for p in curve))
         sys.stdout.flush()
+        baseline = refs["fpfh-ransac"]["edge_success"]
+        passed = next((p["step"] for p in curve if p["held_back"]["edge_success"] > baseline), None)
+        # after every slice: a run cut short keeps its curve, and --extend goes on from it
+        write_atomic(args.work / "convergence.json", json.dumps(
+            {"model": args.model, "data": str(data), "args": {k: str(v) for k, v in vars(args).items()},
+             "curve": curve, "references": refs, "passed_baseline_at": passed, "seconds_per_step": train_seconds / step},
+            indent=2) + "\n")
 
     losses = loss_curves(read_metrics(run_dir / "metrics.jsonl"))["train"]
     plot(curve, losses, refs, args.work / "convergence.png")
-    baseline = refs["fpfh-ransac"]["edge_success"]
-    passed = next((p["step"] for p in curve if p["held_back"]["edge_success"] > baseline), None)
     first, last = curve[0]["held_back"], curve[-1]["held_back"]
-    write_atomic(args.work / "convergence.json", json.dumps(
-        {"model": args.model, "data": str(data), "args": {k: str(v) for k, v in vars(args).items()}, "curve": curve,
-         "references": refs, "passed_baseline_at": passed, "seconds_per_step": train_seconds / args.steps},
-        indent=2) + "\n")
     print(f"\nmodel {args.model}: {train_seconds / args.steps:.2f} s per training step (resumption included); "
           f"held-back edge success {'rose' if last['edge_success'] > first['edge_success'] else 'did not rise'} "
           f"from {first['edge_success']:.2%} (step {curve[0]['step']}) to {last['edge_success']:.2%} "
