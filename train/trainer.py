@@ -65,7 +65,7 @@ from .errors import TrainConfigError, TrainDataError
 from .planner import CostModel, EpochPlan, TokenBudgetPlanner
 from .plots import plot_loss_curves
 from .runlog import RunLog
-from .validate import validate
+from .validate import PreparedBatches, validate
 
 RunStatus = Literal["finished", "preempted", "diverged"]
 _STEP_STREAM = 0x53544550  # seeds the per-step noise apart from the data's streams of the same seed
@@ -119,6 +119,7 @@ class Trainer:
         self.val_dataset = ManifestDataset(self.val_index, train=False, canonical=config.canonical, seed=config.seed,
                                            on_bad_sample="fail", verify_checksums=config.data.verify_checksums)
         self.val_order = seeding.rng(config.seed, _VAL_ORDER_STREAM).permutation(len(self.val_index))
+        self.val_prepared = PreparedBatches()  # every validation of the run uses the same batches
 
         # Model: the descriptor comes from the data (none for a keypoints-only model, which ignores the
         # data's); the initial weights from the seed (DDP then broadcasts rank 0's anyway). Training
@@ -348,7 +349,7 @@ class Trainer:
             self.ema.module if self.ema is not None else self.model, self.val_dataset.open, ids,
             self.val_index.tokens[self.val_order].tolist(), config=config.validation, canonical=config.canonical,
             time_sampler=self.time_sampler, weighting=config.flow.weighting, max_tokens=config.data.max_tokens,
-            dist=self.dist, seed=config.seed)
+            dist=self.dist, seed=config.seed, prepared=self.val_prepared)
         metrics["weights"] = "ema" if self.ema is not None else "model"
         self.log.record("val", self.position.global_step, metrics)
         shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float))

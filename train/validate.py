@@ -6,6 +6,12 @@ order given, into batches of at most `max_tokens` tokens (a larger sample forms 
 b is evaluated by rank b mod world_size with noise seeded by (seed, b), so the numbers do not depend
 on the number of ranks and are comparable between validations of one run.
 
+A run validates the same samples again and again, and their inference-mode canonicalization is
+deterministic: `PreparedBatches` keeps each rank's batches as prepared (opened, canonicalized, packed,
+in host memory) up to PREPARED_TOKENS, so that later validations only run the model. A sample that
+is unreadable or degenerate is reported when its batch is first prepared and counted in bad_samples
+by every validation.
+
 - loss: the configured weighting ("token": mean over all tokens; "sample": mean of the per-sample
   means) over the first `loss_samples` samples.
 - sampling: the first `sampling_samples` samples are registered by the Euler sampler with rigidity
@@ -30,7 +36,7 @@ import torch
 
 from curate.archive import ArchiveError, Sample
 from rap_model import seeding
-from rap_model.canonical import CanonicalConfig, CanonicalSample, canonicalize, lift_poses, pack_samples
+from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, lift_poses, pack_samples
 from rap_model.flow import TimeSampler, flow_matching_step
 from rap_model.metrics import DEFAULT_THRESHOLDS, bbox_longest_axis, registered_cloud, relative_pose_errors, valid_edges
 from rap_model.sampling import SamplerConfig, sample_flow
@@ -39,6 +45,12 @@ from .distributed import Distributed
 from .errors import check
 
 _VALIDATION_STREAM = 0x56414C  # keeps validation noise apart from the training streams of the same seed
+
+# The packed tokens of the batches a PreparedBatches keeps on one rank. A token is held three times (the
+# sample as stored, its canonical form, the packed batch), each 3 + D float32 (D the descriptor's
+# dimension) plus a few bytes: about 0.45 GB at 32-d descriptors, 1024 validation samples of 1,000
+# tokens on one rank or of 8,000 tokens on eight. Batches past the cap are prepared at every validation.
+PREPARED_TOKENS = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -60,6 +72,31 @@ class _ValSample:
     sample_id: int
     sample: Sample
     canonical: CanonicalSample
+
+
+class PreparedBatches:
+    """The validation batches of one rank, kept as prepared for the validations of a run: one
+    `open_sample` and canonical config for all of them (a run's). The first `max_tokens` packed tokens
+    are kept; 0 keeps none, every batch is then prepared when used."""
+
+    def __init__(self, max_tokens: int = PREPARED_TOKENS):
+        self.max_tokens = max_tokens
+        self.tokens = 0  # packed tokens kept
+        self._batches: dict[tuple[int, ...], tuple[list[_ValSample], PackedBatch | None, int]] = {}
+
+    def get(self, ids: list[int], open_sample: Callable[[int], Sample],
+            canonical: CanonicalConfig) -> tuple[list[_ValSample], PackedBatch | None, int]:
+        """(usable samples, their packed batch in host memory or None when there is none, skipped count)."""
+        key = tuple(ids)
+        found = self._batches.get(key)
+        if found is None:
+            batch, skipped = _open(ids, open_sample, canonical)
+            found = batch, pack_samples([item.canonical for item in batch]) if batch else None, skipped
+            tokens = 0 if found[1] is None else found[1].n_tokens
+            if self.max_tokens and self.tokens + tokens <= self.max_tokens:
+                self._batches[key] = found
+                self.tokens += tokens
+        return found
 
 
 @dataclass(frozen=True)
@@ -98,9 +135,11 @@ def validate(
     max_tokens: int,
     dist: Distributed,
     seed: int,
+    prepared: PreparedBatches | None = None,
 ) -> dict[str, float]:
     """Validation metrics (identical on every rank) of `model` on samples `ids` with token counts
-    `tokens` (for packing), each opened by `open_sample(id)` on the rank that evaluates it.
+    `tokens` (for packing), each opened by `open_sample(id)` on the rank that evaluates it; `prepared`
+    keeps batches for the next validations of the same samples (None: none kept).
 
     Keys: loss, loss_samples, loss_tokens, bad_samples (unreadable or degenerate, skipped with a
     warning), and with sampling: edge_success, graph_success, re_mean_deg, re_median_deg, te_mean, te_median,
@@ -110,13 +149,15 @@ def validate(
         raise ValueError(f"validate: {len(ids)} sample ids but {len(tokens)} token counts")
     loss_batches = _pack(ids[:config.loss_samples], tokens[:config.loss_samples], max_tokens)
     sampling_batches = _pack(ids[:config.sampling_samples], tokens[:config.sampling_samples], max_tokens)
+    prepared = PreparedBatches(0) if prepared is None else prepared
     token_sum = sample_sum = n_tokens = n_samples = bad = 0.0
     scores: list[EdgeScores] = []
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
-            for batch, packed, generator, skipped in _batches(loss_batches, open_sample, canonical, dist, seed, 0):
+            for batch, packed, generator, skipped in _batches(loss_batches, open_sample, canonical, prepared,
+                                                              dist, seed, 0):
                 bad += skipped
                 if packed is None:
                     continue
@@ -126,7 +167,7 @@ def validate(
                 n_tokens += packed.n_tokens
                 n_samples += packed.n_samples
             for _, sample, poses, skipped in _registered(model, sampling_batches, open_sample, config, canonical,
-                                                         dist, seed):
+                                                         prepared, dist, seed):
                 bad += skipped
                 if sample is not None:
                     scores.append(score_registration(sample, poses))
@@ -155,16 +196,17 @@ def register_samples(model: torch.nn.Module, open_sample: Callable[[int], Sample
     try:
         with torch.no_grad():
             return {sample_id: poses for sample_id, sample, poses, _ in _registered(
-                model, _pack(ids, tokens, max_tokens), open_sample, config, canonical, dist, seed) if sample is not None}
+                model, _pack(ids, tokens, max_tokens), open_sample, config, canonical, PreparedBatches(0), dist, seed)
+                if sample is not None}
     finally:
         model.train(was_training)
 
 
 def _registered(model, batches: list, open_sample: Callable[[int], Sample], config: SamplerConfig,
-                canonical: CanonicalConfig, dist: Distributed, seed: int):
+                canonical: CanonicalConfig, prepared: PreparedBatches, dist: Distributed, seed: int):
     """Per registered sample: (id, sample, metric poses, 0); per batch with skipped samples also
     (None, None, None, their number). The sampling noise of batch b is stream 1 of `_batches`."""
-    for batch, packed, generator, skipped in _batches(batches, open_sample, canonical, dist, seed, 1):
+    for batch, packed, generator, skipped in _batches(batches, open_sample, canonical, prepared, dist, seed, 1):
         if skipped:
             yield None, None, None, skipped
         if packed is None:
@@ -250,13 +292,13 @@ def _skipped(sample_id: int, reason: str) -> None:
     print(f"rap-train: warning: validation sample {sample_id} skipped: {reason}", file=sys.stderr, flush=True)
 
 
-def _batches(batches: list, open_sample: Callable[[int], Sample], canonical: CanonicalConfig, dist: Distributed,
-             seed: int, stream: int):
+def _batches(batches: list, open_sample: Callable[[int], Sample], canonical: CanonicalConfig,
+             prepared: PreparedBatches, dist: Distributed, seed: int, stream: int):
     """This rank's batches: (readable samples, their packed batch on the device or None when none is
     readable, the batch's noise generator, the number of skipped samples)."""
     for b, batch_ids in _mine(batches, dist):
-        batch, skipped = _open(batch_ids, open_sample, canonical)
-        packed = pack_samples([item.canonical for item in batch]).to(dist.device) if batch else None
+        batch, packed, skipped = prepared.get(batch_ids, open_sample, canonical)
+        packed = None if packed is None else packed.to(dist.device)
         yield batch, packed, torch.Generator().manual_seed(seeding.int_seed(seed, _VALIDATION_STREAM, stream, b)), skipped
 
 
