@@ -155,7 +155,9 @@ def validate(
     was_training = model.training
     model.eval()
     try:
-        with torch.no_grad():
+        # Inference mode rather than no_grad: the same kernels and numbers, without the version counters
+        # and view tracking no_grad still keeps (the batches it makes are used in validation only).
+        with torch.inference_mode():
             for batch, packed, generator, skipped in _batches(loss_batches, open_sample, canonical, prepared,
                                                               dist, seed, 0):
                 bad += skipped
@@ -194,7 +196,7 @@ def register_samples(model: torch.nn.Module, open_sample: Callable[[int], Sample
     was_training = model.training
     model.eval()
     try:
-        with torch.no_grad():
+        with torch.inference_mode():  # as in validate
             return {sample_id: poses for sample_id, sample, poses, _ in _registered(
                 model, _pack(ids, tokens, max_tokens), open_sample, config, canonical, PreparedBatches(0), dist, seed)
                 if sample is not None}
