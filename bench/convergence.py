@@ -2,6 +2,8 @@
 classical baseline?
 
     OMP_NUM_THREADS=1 python -m bench.convergence                      # tiny, 1500 steps, ~30 min on 1 core
+    OMP_NUM_THREADS=1 python -m bench.convergence --steps 3000 --slices 10 --extend   # on to 3000 steps
+    python -m bench.convergence --device cuda --model small --steps 20000 --slices 20  # on a GPU (never run: none lent yet)
     python -m bench.convergence --rotation yaw_tilt --max-range 100    # RAP's own rule at the full range
 
 1. Data: the synthetic LiDAR recording (`curate synth`: --train-sequences scenes 00, 02, 03, ... and
@@ -16,29 +18,39 @@ classical baseline?
    --fit-samples training samples without augmentation, with the rigidity-forcing sampler, scored as
    `rap-eval --protocol paper` scores them (`train.evaluate`).
 4. Output: the learning curve (edge and graph success at 15 deg / 2.5 %, pairwise success of the
-   two-view samples by KITTI's criterion, median RE and TE) per slice beside the references, the
-   seconds per training step, and convergence.png / convergence.json under --work.
+   two-view samples by KITTI's criterion, median RE and TE, the first estimate's error) per slice
+   beside the references, the seconds per training step, and convergence.png / convergence.json
+   under --work (written after every slice; --extend goes on from them).
 
 Measured 2026-12-25 on the 2-core development machine (no GPU) with the defaults: 7 training scenes
 of 40 frames (140 samples of 2-8 views of 300 keypoints, MiniSpinNet), 12 held-back samples (167
-edges), tiny, 8,000 tokens per step, 0.93 s per step on one core, 1500 steps in 23 min:
+edges), tiny, 8,000 tokens per step, 0.90 s per step on one core; 1500 steps, then `--steps 3000
+--slices 10 --extend`, 45 min of training in all. "first est." is `first_estimate_error` (1: every
+point at the centroid; the references' from their poses):
 
-    step                  300     600     900    1200    1500   identity   FPFH + RANSAC
-    held back: edge       0.0 %   3.0 %   4.2 %   3.0 %   4.2 %   25.8 %    100 %
-    held back: RE med    24.9    24.9    23.5    29.2    29.5     28.3 deg    0.03 deg
-    held back: TE med    22.0    15.9    14.2    14.8    15.8      9.7 m      0.005 m
-    fit (8 train): edge   1.7 %   1.7 %   4.2 %   5.9 %   6.7 %
-    fit: RE / TE med     24.6/26.8  25.3/19.0  22.5/16.2  16.7/17.8  15.5/15.5 deg/m
+    step                    300   600   900  1200  1500  1800  2100  2400  2700  3000  identity  FPFH+RANSAC
+    held back: edge [%]     0.6   1.8   3.6   2.4   0.6   3.0   3.0   4.8   3.6   5.4    11.4      33.5
+    held back: first est.  .609  .505  .439  .395  .433  .457  .445  .428  .425  .416    .498      .822
+    held back: RE med [deg] 28.6  31.9  28.0  29.0  26.1  28.4  29.1  30.7  29.7  29.8   28.3      10.4
+    held back: TE med [m]  12.9  13.6  12.6  12.6  12.7  12.8  12.8  11.7  12.0  12.3     9.7       8.4
+    fit (8 train): edge [%] 0.0   1.7   9.2   8.4   5.9   9.2  10.9  10.9  11.8  22.7
+    fit: first est.        .431  .237  .132  .080  .097  .086  .060  .071  .068  .057
 
-The training loss falls from 1.1 to ~0.03 and the training samples' registration improves from slice to
-slice, the held-back samples' only in TE: within 1,500 CPU steps the model neither generalizes to
-sequence 01 nor passes the identity or FPFH + RANSAC. The defaults are the easiest setting tried:
-- `--rotation none` (views keep the rotations they were recorded with) at a 40 m crop;
-- RAP's rule, `--rotation yaw_tilt` (every view turned by a uniform yaw), at the full 100 m range: 0-1.8 %
-  up to step 600 with the median RE between 25 and 146 deg and no trend (2,000 tokens per step; 8,000:
-  1.2 % and 0 % at steps 100 and 200). There the canonical unit is 1.5 x the anchor's farthest keypoint
-  (~150 m), so a 5 m translation is 0.03 units, a faint signal beside the flow's unit noise;
-- `--rotation none` at 100 m, 2,000 tokens per step: 0-1.2 % up to step 600, median TE 18-22 m.
+The model learns, and more slowly on held-back scenes than on its training samples: held-back edge
+success rises from 0.6 % to 5.4 % (noisily: 167 edges) and the first estimate's error falls from 0.61
+to 0.42, below the identity's 0.50 from step 900 on; on the training samples edge success reaches
+22.7 % and the error 0.06. Within 3,000 CPU steps it passes neither the identity's edge success nor FPFH +
+RANSAC's (whose failures are gross, hence its first-estimate error of 0.82). From step 1200 the
+held-back error stays near 0.42 while the fit's keeps falling: 140 training samples are too few for
+this model to generalize further. With the crop the canonical unit is ~60 m (1.5 x the anchor's
+farthest keypoint), so the 2.5 % TE threshold (~2 m) is ~0.03 units.
+
+Earlier runs (before the range crop applied to undistorted recordings, i.e. at the full 100 m range,
+where the identity scored 25.8 % and FPFH + RANSAC 100 %) showed no held-back trend within 1,500 steps:
+`--rotation none`: 0-4.2 %; RAP's rule `--rotation yaw_tilt` (every view turned by a uniform yaw):
+0-1.8 % up to step 600 with the median RE between 25 and 146 deg. A sanity check of capacity: tiny
+trained on 4 training samples alone (one full batch, AdamW 3e-3, 600 steps) reached a median RE of
+6.7 deg against the identity's 13.7, but its TE (10.8 m) stayed above the identity's (6.5 m).
 """
 
 from __future__ import annotations
