@@ -83,6 +83,15 @@ def valid_edges(n_views: int, overlap: np.ndarray | None = None) -> np.ndarray:
     return np.stack([i, j], axis=1)
 
 
+def scoring_overlap(overlap: np.ndarray) -> np.ndarray | None:
+    """The overlap matrix (N, N) a registration of N views is scored by: `overlap`, or None (every pair
+    an edge, as `valid_edges` reads None) when no pair of views overlaps. Views curated with zero
+    overlap (a ModelNet pair of zero voxel IoU, which its preset allows) are still one registration
+    problem, and validation and rap-eval score them on every pair alike."""
+    overlap = np.asarray(overlap, dtype=np.float64)
+    return overlap if len(valid_edges(len(overlap), overlap)) else None
+
+
 def bbox_longest_axis(points: np.ndarray) -> float:
     """Longest edge of the axis-aligned bounding box of points (M, 3)."""
     points = np.asarray(points, dtype=np.float64)

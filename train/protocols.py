@@ -31,7 +31,7 @@ import numpy as np
 
 from curate.archive import Sample
 from rap_model.geometry import invert_transform
-from rap_model.metrics import DEFAULT_THRESHOLDS, evaluate_multiview, valid_edges
+from rap_model.metrics import DEFAULT_THRESHOLDS, evaluate_multiview, scoring_overlap
 
 from .correspondences import correspondence_rmse, pair_geometry, view_points
 from .errors import check
@@ -162,10 +162,7 @@ def score_sample(sample: Sample, dataset: str, poses_est: np.ndarray, assign: Ma
     """Score estimated poses (N, 4, 4), world-from-view in any global frame, of `sample` (from `dataset`)."""
     keypoints = [view.keypoints for view in sample.views()]
     overlap = np.asarray(sample.meta["overlap"], dtype=np.float64)
-    # Views that share no curated overlap (a ModelNet pair of zero voxel IoU, which its preset allows)
-    # are still one registration problem: then every pair is an edge.
-    edge_overlap = overlap if len(valid_edges(sample.n_views, overlap)) else None
-    metrics = evaluate_multiview(keypoints, sample.poses, poses_est, edge_overlap)
+    metrics = evaluate_multiview(keypoints, sample.poses, poses_est, scoring_overlap(overlap))
     success = ((metrics.rotation_error_deg < DEFAULT_THRESHOLDS.rotation_deg)
                & (metrics.normalized_translation_error < DEFAULT_THRESHOLDS.translation_ratio))
     pairwise = {}

@@ -16,7 +16,7 @@ by every validation.
   means) over the first `loss_samples` samples.
 - sampling: the first `sampling_samples` samples are registered by the Euler sampler with rigidity
   forcing (`rap_model.sampling`) and their poses lifted to metric ones. On every valid (overlapping)
-  view pair: RE and TE of the relative pose; an edge succeeds below 15 degrees and 2.5 % of the
+  view pair (every pair where none overlaps, `rap_model.metrics.scoring_overlap`): RE and TE of the relative pose; an edge succeeds below 15 degrees and 2.5 % of the
   ground-truth registered keypoint cloud's longest bounding-box axis (the paper's thresholds), a
   sample's graph succeeds when all its edges do. Edge success is pooled over all edges; RE and TE
   are given as mean and median over edges, TE in the data's metric unit.
@@ -38,7 +38,8 @@ from curate.archive import ArchiveError, Sample
 from rap_model import seeding
 from rap_model.canonical import CanonicalConfig, CanonicalSample, PackedBatch, canonicalize, lift_poses, pack_samples
 from rap_model.flow import TimeSampler, flow_matching_step
-from rap_model.metrics import DEFAULT_THRESHOLDS, bbox_longest_axis, registered_cloud, relative_pose_errors, valid_edges
+from rap_model.metrics import (DEFAULT_THRESHOLDS, bbox_longest_axis, registered_cloud, relative_pose_errors,
+                               scoring_overlap, valid_edges)
 from rap_model.sampling import SamplerConfig, sample_flow
 
 from .distributed import Distributed
@@ -114,8 +115,9 @@ class EdgeScores:
 
 
 def score_registration(sample: Sample, poses_est: np.ndarray) -> EdgeScores:
-    """RE and TE on the valid edges of `sample` for estimated poses (N, 4, 4) in any global frame."""
-    edges = valid_edges(sample.n_views, np.asarray(sample.meta["overlap"], dtype=np.float64))
+    """RE and TE on the scored edges of `sample` (`scoring_overlap`) for estimated poses (N, 4, 4) in any
+    global frame."""
+    edges = valid_edges(sample.n_views, scoring_overlap(sample.meta["overlap"]))
     keypoints = [view.keypoints for view in sample.views()]
     extent = bbox_longest_axis(registered_cloud(keypoints, sample.poses))
     re, te = relative_pose_errors(sample.poses, poses_est, edges)

@@ -12,6 +12,7 @@ from rap_model.metrics import (
     registered_cloud,
     relative_pose_errors,
     rotation_error_deg,
+    scoring_overlap,
     translation_error,
     valid_edges,
 )
@@ -148,3 +149,12 @@ def test_bad_input():
         relative_pose_errors(poses, poses, [[0, 4]])
     with pytest.raises(ValueError, match="views"):
         registered_cloud(views[:2], poses)
+
+
+def test_views_without_any_overlap_are_scored_on_every_pair():
+    overlap = np.zeros((3, 3))
+    assert scoring_overlap(overlap) is None and len(valid_edges(3, scoring_overlap(overlap))) == 3
+    some = np.zeros((3, 3))
+    some[0, 2] = 0.1
+    np.testing.assert_array_equal(scoring_overlap(some), some)
+    np.testing.assert_array_equal(valid_edges(3, scoring_overlap(some)), [[0, 2]])

@@ -19,6 +19,7 @@ from train.evaluate import MethodResult, load_eval_config
 from train.correspondences import correspondence_rmse
 from train.protocols import (BENCHMARKS, PAIRWISE_CRITERIA, PairwiseCriterion, ProtocolConfig, criterion_for,
                              parse_assignments, score_sample)
+from train.validate import score_registration
 
 
 def rotation_z(degrees: float) -> np.ndarray:
@@ -266,3 +267,11 @@ def test_a_pair_without_curated_overlap_is_scored_on_its_one_edge():
     assert exact.re_deg.shape == (1,) and exact.benchmark == "ModelNet" and exact.pairwise_success is True
     turned = score_sample(sample, "modelnet40", perturbed(sample, 1, degrees=10.0))
     assert turned.re_deg[0] == pytest.approx(10.0, abs=1e-6) and turned.pairwise_success is False
+
+
+def test_validation_scores_a_pair_without_curated_overlap_as_rap_eval_does():
+    sample = make_sample(overlap=0.0)
+    scores = score_registration(sample, perturbed(sample, 1, degrees=10.0))
+    assert scores.rotation_error_deg.shape == (1,)
+    assert scores.rotation_error_deg[0] == pytest.approx(score_sample(sample, "modelnet40", perturbed(
+        sample, 1, degrees=10.0)).re_deg[0])
