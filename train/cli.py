@@ -55,6 +55,7 @@ from the last checkpoint); 130 interrupted; 1 anything else, a bug (with its tra
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import sys
 from pathlib import Path
 
@@ -101,6 +102,10 @@ def export_parser() -> argparse.ArgumentParser:
 
 
 def train_main(argv: list[str] | None = None) -> int:
+    # A rank that dies in native code (a segfault, or std::terminate's abort in a C++ thread at exit, seen
+    # once in a 2-rank CPU run and not reproduced) prints every thread's Python stack instead of nothing.
+    if not faulthandler.is_enabled():
+        faulthandler.enable()
     args = train_parser().parse_args(argv)
     return _guarded("rap-train", lambda: _train(args))
 

@@ -157,6 +157,21 @@ def test_rap_train_killed_by_sigterm_resumes_from_its_checkpoint(curated_synthet
     assert_same_weights(final_state(out), final_state(reference))
 
 
+def test_a_rank_aborted_in_native_code_prints_its_python_stacks(curated_synthetic, tmp_path):
+    out = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "RANK", "WORLD_SIZE"))}
+    command = [sys.executable, "-m", "train.cli", "--config", str(TINY), *overrides(curated_synthetic, out)]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while steps_logged(out) < 1 and process.poll() is None:
+        assert time.monotonic() < deadline, "rap-train made no progress"
+        time.sleep(0.05)
+    process.send_signal(signal.SIGABRT)  # what std::terminate raises
+    output, _ = process.communicate(timeout=120)
+    assert process.returncode == -signal.SIGABRT, output
+    assert "Fatal Python error: Aborted" in output and "Current thread" in output, output
+
+
 def test_truncated_newest_checkpoint_is_passed_over(curated_synthetic, reference, tmp_path, capsys):
     out = tmp_path / "run"
     shutil.copytree(reference, out)
