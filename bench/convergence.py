@@ -222,7 +222,7 @@ def extended_curve(args, parser) -> list[dict]:
     curve = run["curve"]
     slice_steps = round(int(run["args"]["steps"]) / int(run["args"]["slices"]))
     done = curve[-1]["step"]
-    if round(args.steps / args.slices) != slice_steps or done >= args.steps:
+    if round(len(curve) * args.steps / args.slices) != done or done >= args.steps:
         parser.error(f"--extend: {stored} ends at step {done} with slices of {slice_steps} steps; ask for more "
                      f"--steps in slices of that length (e.g. --steps {2 * done} --slices {2 * done // slice_steps})")
     return curve
@@ -268,6 +268,7 @@ def main() -> None:
     from train.plots import loss_curves
     from train.runlog import read_metrics
 
+    curve = extended_curve(args, parser) if args.extend else []  # checked before any work
     args.work.mkdir(parents=True, exist_ok=True)
     data = make_data(args.work, args.frames, args.train_sequences, args.beta, args.max_range)
     held_back = load_eval_samples([data], "val", args.val_samples)
@@ -277,10 +278,7 @@ def main() -> None:
     refs = references(args.work, held_back)
 
     run_dir = args.work / f"run_{args.model}"
-    if args.extend:
-        curve = extended_curve(args, parser)
-    else:
-        curve = []
+    if not args.extend:
         shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run: an old one's checkpoints would be resumed
     overrides = [f"data.manifests=[{{path: {data}, rotation: {args.rotation}}}]", f"out_dir={run_dir}", f"model.name={args.model}",
                  "loop.epochs=1000000", "loop.val_every=0", "loop.ckpt_every_steps=0", "loop.log_every=10",
