@@ -136,15 +136,13 @@ def first_estimate_error(model, samples, device, seed: int = 0) -> float:
     forward per sample and far less noisy than the success rate of a few hundred edges."""
     import torch
 
-    from rap_model.canonical import canonicalize, pack_samples
+    from rap_model.canonical import pack_samples
 
     generator = torch.Generator().manual_seed(seed)
     error = target = 0.0
     with torch.no_grad():
         for s in samples:
-            views = s.sample.views()
-            canonical = canonicalize([v.keypoints for v in views], [v.features for v in views], s.sample.poses)
-            batch = pack_samples([canonical]).to(device)
+            batch = pack_samples([registered(s.sample, s.sample.poses)]).to(device)
             x1 = torch.randn(batch.n_tokens, 3, generator=generator).to(device)
             velocity = model(x1, torch.ones(1, device=device), batch.cond, batch.features, batch.scales, batch.anchor,
                              batch.cu_views, batch.cu_samples).float()
@@ -156,16 +154,20 @@ def first_estimate_error(model, samples, device, seed: int = 0) -> float:
 def pose_estimate_error(samples, poses) -> float:
     """`first_estimate_error` of the registration by `poses` (N, 4, 4) per sample: the registered target
     those poses give, against the true one, in the same canonical frame."""
-    from rap_model.canonical import canonicalize
-
     error = target = 0.0
     for s, estimate in zip(samples, poses):
-        views = s.sample.views()
-        keypoints, features = [v.keypoints for v in views], [v.features for v in views]
-        truth = canonicalize(keypoints, features, s.sample.poses).x0
-        error += float(np.square(canonicalize(keypoints, features, estimate).x0 - truth).sum())
+        truth = registered(s.sample, s.sample.poses).x0
+        error += float(np.square(registered(s.sample, estimate).x0 - truth).sum())
         target += float(np.square(truth).sum())
     return error / target
+
+
+def registered(sample, poses):
+    """`sample` canonicalized for inference, its target x0 the views registered by `poses` (N, 4, 4)."""
+    from rap_model.canonical import canonicalize
+
+    views = sample.views()
+    return canonicalize([v.keypoints for v in views], [v.features for v in views], poses)
 
 
 def row(label: str, p: dict) -> str:
